@@ -1,0 +1,124 @@
+"""`stair-bench bench`: the speed figures the design budgets for, measured on this machine.
+
+Each figure is a rate over a fixed wall-clock window (after a warm-up), so the command takes
+about the same time everywhere. Ratios compare like with like: env stepping against raw
+mj_step of the same scene, task-scene rendering against an empty scene at the same size.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+
+from stair_bench.robot import CAMERAS, add_stage, load_platform
+
+
+def _rate(fn: Callable[[], object], seconds: float, warmup: int = 3) -> float:
+    """Calls per second of `fn`, over at least `seconds` of wall-clock time."""
+    for _ in range(warmup):
+        fn()
+    n, start = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds:
+            return n / elapsed
+
+
+def empty_scene_model() -> mujoco.MjModel:
+    """The bare stage (table, lights, primary camera; no robot, no objects).
+
+    The reference for render_ratio: the renderer's fixed cost per frame in this benchmark's own
+    scene, so the ratio says what the arms and the task objects cost on top of it.
+    """
+    spec = mujoco.MjSpec()
+    add_stage(spec, load_platform())
+    return spec.compile()
+
+
+def run_bench(task: str = "lift_block", image_size: int = 128, seconds: float = 2.0) -> dict[str, object]:
+    """Measure the budgets of DESIGN.md on `task`; returns a flat JSON-able dict."""
+    from stair_bench.demos.ik import DualArmIK
+    from stair_bench.env import StairBenchEnv
+    from stair_bench.rendering import CameraRig
+
+    results: dict[str, object] = {
+        "task": task,
+        "image_size": image_size,
+        "machine": platform.processor() or platform.machine(),
+    }
+    env = StairBenchEnv(task, obs_mode="state", image_size=image_size)
+    env.reset(seed=0)
+    model, data = env.model, env.data
+    results["substeps"] = env.substeps
+    results["timestep_s"] = model.opt.timestep
+    results["mj_step_per_s"] = _rate(lambda: mujoco.mj_step(model, data), seconds)
+
+    env.reset(seed=0)
+    hold = env.robot.home_ctrl.astype(np.float32)
+    results["env_step_per_s"] = _rate(lambda: env.step(hold), seconds)
+    results["env_overhead_ratio"] = results["env_step_per_s"] * env.substeps / results["mj_step_per_s"]
+
+    rig = CameraRig(model, image_size, image_size)
+
+    def render_all() -> None:
+        for cam in CAMERAS:
+            rig.render(data, cam)
+
+    results["render_fps_per_camera"] = _rate(render_all, seconds) * len(CAMERAS)
+    rig.close()
+    empty = empty_scene_model()
+    empty_data = mujoco.MjData(empty)
+    mujoco.mj_forward(empty, empty_data)
+    empty_rig = CameraRig(empty, image_size, image_size)
+    results["empty_render_fps"] = _rate(lambda: empty_rig.render(empty_data, "primary"), seconds)
+    empty_rig.close()
+    results["render_ratio"] = results["render_fps_per_camera"] / results["empty_render_fps"]
+    results["rgb_env_step_per_s"] = _rate(_rgb_stepper(task, image_size), seconds)
+
+    ik = DualArmIK()
+    ik.set_joints(np.concatenate([env.robot.home_ctrl[:6], env.robot.home_ctrl[7:13]]))
+    rng = np.random.default_rng(0)
+    targets = [
+        {side: ik.tcp_pose(side)[0] + rng.uniform(-0.05, 0.05, 3) for side in ("left", "right")} for _ in range(16)
+    ]
+    rots = {side: ik.tcp_pose(side)[1] for side in ("left", "right")}
+    counter = iter(range(10**9))
+
+    def ik_step() -> None:
+        goal = targets[next(counter) % len(targets)]
+        for side in ("left", "right"):
+            ik.set_target(side, goal[side], rots[side])
+        ik.step()
+
+    results["ik_solves_per_s"] = _rate(ik_step, seconds)
+    env.close()
+    return results
+
+
+def _rgb_stepper(task: str, image_size: int) -> Callable[[], object]:
+    """env.step with all three cameras rendered: what data generation and rollouts pay."""
+    from stair_bench.env import StairBenchEnv
+
+    env = StairBenchEnv(task, obs_mode="rgb", image_size=image_size)
+    env.reset(seed=0)
+    hold = env.robot.home_ctrl.astype(np.float32)
+    return lambda: env.step(hold)
+
+
+TARGETS = {"env_overhead_ratio": 0.9, "render_ratio": 0.3, "ik_solves_per_s": 1000.0}
+
+
+def format_bench(results: dict[str, object]) -> str:
+    lines = []
+    for key, value in results.items():
+        text = f"{value:,.3f}" if isinstance(value, float) else str(value)
+        target = TARGETS.get(key)
+        mark = "" if target is None else f"   (target >= {target:g}: {'ok' if value >= target else 'BELOW'})"
+        lines.append(f"{key:24s} {text}{mark}")
+    return "\n".join(lines)

@@ -1,0 +1,204 @@
+"""The gymnasium env shared by every task: spaces, stepping at 30 Hz, cameras, rendering.
+
+Action: 14-D absolute joint-position targets, (6 joints + gripper) for the left arm then the
+right, in the actuators' units (joint angles [rad]; gripper = one finger's slide [m],
+0 = closed, 0.035 = fully open), as the real PiPER and ALOHA-style datasets record them.
+Observation: `qpos` (the same 14 coordinates, measured), `gripper_width` (2, [m]) and, with
+obs_mode="rgb", one uint8 image per camera under `<camera>_image`.
+`info` carries `is_success` every step plus privileged state for tools: the task's
+sub-conditions, TCP positions and object poses.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any, ClassVar, Literal
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from stair_bench.errors import ConfigError, DisplayError, ShapeError, StairBenchError
+from stair_bench.rendering import CameraRig
+from stair_bench.robot import ARM_SIDES, CAMERAS, DualArm, RenderQuality, build_platform_spec
+from stair_bench.tasks import Task, get_task
+from stair_bench.tasks.base import CONTROL_HZ
+
+ObsMode = Literal["rgb", "state"]
+NO_DISPLAY = (
+    "no display found (DISPLAY is unset): the interactive viewer needs a desktop session. "
+    "Use render_mode='rgb_array' or `stair-bench video` to record a clip instead."
+)
+ACTION_DIM = 14
+GRIPPER_INDEX = np.array([6, 13])  # the gripper entries of the 14-D action / qpos layout
+
+
+def _image_hw(size: int | tuple[int, int]) -> tuple[int, int]:
+    h, w = (size, size) if isinstance(size, int) else tuple(size)
+    if h < 8 or w < 8:
+        raise ConfigError(f"image size must be at least 8x8 pixels, got {h}x{w}")
+    return int(h), int(w)
+
+
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+class StairBenchEnv(gym.Env):
+    # "human" (MuJoCo's viewer) is offered only where a display exists.
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["rgb_array", *(["human"] if has_display() else [])],
+        "render_fps": CONTROL_HZ,
+    }
+
+    def __init__(
+        self,
+        task: str | type[Task] = "lift_block",
+        obs_mode: ObsMode = "rgb",
+        image_size: int | tuple[int, int] = 128,
+        cameras: tuple[str, ...] = CAMERAS,
+        render_mode: str | None = None,
+        render_size: tuple[int, int] = (360, 640),
+        render_quality: RenderQuality = "fast",
+        terminate_on_success: bool = True,
+    ) -> None:
+        """
+        Args:
+            task: a registered task name ("lift_block", "InsertPenCap", ...) or Task class.
+            obs_mode: "rgb" for camera images plus proprioception, "state" for no images.
+            image_size: policy image size in pixels, an int (square) or (height, width).
+            cameras: which of the platform's cameras to observe.
+            render_mode: "rgb_array" (primary camera frames for videos) or "human" (viewer).
+            render_size: (height, width) of `render()` frames; the paper's cameras are 360x640.
+            render_quality: "fast" (decimated merged meshes) or "full" (Menagerie's meshes).
+            terminate_on_success: end the episode at the first successful step.
+        """
+        task_cls = get_task(task) if isinstance(task, str) else task
+        if obs_mode not in ("rgb", "state"):
+            raise ConfigError(f"obs_mode must be 'rgb' or 'state', got {obs_mode!r}")
+        if render_mode == "human" and not has_display():
+            raise DisplayError(NO_DISPLAY)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}"
+            )
+        unknown = [c for c in cameras if c not in CAMERAS]
+        if unknown:
+            raise ConfigError(f"unknown camera(s) {unknown}; the platform has {list(CAMERAS)}")
+        self.task = task_cls()
+        self.obs_mode = obs_mode
+        self.cameras = tuple(cameras)
+        self.image_hw = _image_hw(image_size)
+        self.render_mode = render_mode
+        self.render_hw = _image_hw(render_size)
+        self.terminate_on_success = terminate_on_success
+        self.substeps = task_cls.physics_substeps
+
+        spec = build_platform_spec(render_quality, timestep=task_cls.timestep())
+        self.task.build(spec)
+        try:
+            self.model = spec.compile()
+        except ValueError as e:
+            raise StairBenchError(f"task {task_cls.name!r} does not compile: {e}") from None
+        self.data = mujoco.MjData(self.model)
+        self.robot = DualArm(self.model)
+        self.task.bind(self.model, self.robot)
+        self._act = self.robot.actuator_ids
+        self._tcp_sites = np.array([self.robot.tcp_site[s] for s in ARM_SIDES])
+
+        self.action_space = gym.spaces.Box(
+            self.robot.ctrl_low.astype(np.float32), self.robot.ctrl_high.astype(np.float32), dtype=np.float32
+        )
+        obs_spaces: dict[str, gym.Space] = {
+            "qpos": gym.spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32),
+            "gripper_width": gym.spaces.Box(-np.inf, np.inf, (2,), np.float32),
+        }
+        if obs_mode == "rgb":
+            for cam in self.cameras:
+                obs_spaces[f"{cam}_image"] = gym.spaces.Box(0, 255, (*self.image_hw, 3), np.uint8)
+        self.observation_space = gym.spaces.Dict(obs_spaces)
+        self._rig: CameraRig | None = None
+        self._render_rig: CameraRig | None = None
+        self._viewer = None
+
+    # --- gymnasium API ---------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self.robot.qpos_adr] = self.robot.home_ctrl
+        self.data.ctrl[self._act] = self.robot.home_ctrl
+        self.task.initialize_episode(self.data, self.np_random)
+        mujoco.mj_forward(self.model, self.data)
+        evaluation = self.task.evaluate(self.data)
+        return self._observation(), self._info(evaluation)
+
+    def step(self, action: np.ndarray):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ShapeError(
+                f"Action dimension mismatch. Expected ({ACTION_DIM},): 6 joint targets + 1 gripper per arm, "
+                f"left then right; found {action.shape}."
+            )
+        if not math.isfinite(action.sum()):
+            raise ShapeError(f"Action contains NaN or infinite values: {action}")
+        # Out-of-range targets are clipped to the actuators' ranges, as the hardware does.
+        self.data.ctrl[self._act] = np.minimum(np.maximum(action, self.robot.ctrl_low), self.robot.ctrl_high)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        evaluation = self.task.evaluate(self.data)
+        terminated = evaluation.success and self.terminate_on_success
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), float(evaluation.success), terminated, False, self._info(evaluation)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode == "rgb_array":
+            if self._render_rig is None:
+                self._render_rig = CameraRig(self.model, *self.render_hw, shadows=True)
+            return self._render_rig.render(self.data, "primary")
+        if self.render_mode == "human":
+            if self._viewer is None:
+                self._viewer = launch_viewer(self.model, self.data)
+            self._viewer.sync()
+        return None
+
+    def close(self) -> None:
+        for rig in (self._rig, self._render_rig):
+            if rig is not None:
+                rig.close()
+        self._rig = self._render_rig = None
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+
+    # --- helpers -------------------------------------------------------------------------------
+    def render_camera(self, camera: str, segmentation: bool = False) -> np.ndarray:
+        """One policy camera at the observation size (lazily creates the renderer)."""
+        if self._rig is None:
+            self._rig = CameraRig(self.model, *self.image_hw, shadows=False)
+        return self._rig.render(self.data, camera, segmentation)
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        qpos = self.data.qpos[self.robot.qpos_adr].astype(np.float32)
+        obs = {"qpos": qpos, "gripper_width": 2.0 * qpos[GRIPPER_INDEX]}
+        if self.obs_mode == "rgb":
+            for cam in self.cameras:
+                obs[f"{cam}_image"] = self.render_camera(cam)
+        return obs
+
+    def _info(self, evaluation) -> dict[str, Any]:
+        return {
+            "is_success": evaluation.success,
+            "conditions": evaluation.conditions,
+            "tcp_pos": self.data.site_xpos[self._tcp_sites].copy(),
+            "object_poses": self.task.object_poses(self.data),
+        }
+
+
+def launch_viewer(model: mujoco.MjModel, data: mujoco.MjData):
+    """MuJoCo's passive viewer, or a DisplayError where there is no display to show it on."""
+    if not has_display():
+        raise DisplayError(NO_DISPLAY)
+    import mujoco.viewer
+
+    return mujoco.viewer.launch_passive(model, data)

@@ -1,0 +1,54 @@
+"""Where stair-bench keeps files it builds once per machine (render meshes, pre-trained encoders).
+
+The cache is outside the source tree so a regular `pip install .` works read-only; set
+STAIR_BENCH_CACHE to move it (CI and tests point it at a temporary folder).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tempfile
+from collections.abc import Callable
+
+
+def cache_dir() -> pathlib.Path:
+    """The per-machine cache folder, created on first use."""
+    root = os.environ.get("STAIR_BENCH_CACHE")
+    if root:
+        path = pathlib.Path(root)
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
+        path = pathlib.Path(base) / "stair_bench"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def asset_path(*parts: str) -> pathlib.Path:
+    """A file under the project's `assets/` folder, from a source checkout or an installed wheel.
+
+    The wheel installs `assets/` inside the package as `stair_bench/assets` (see
+    pyproject.toml); a checkout or editable install has it beside the package.
+    """
+    package = pathlib.Path(__file__).resolve().parent
+    for root in (package / "assets", package.parent / "assets"):
+        if (root / "platform.toml").is_file():
+            return root.joinpath(*parts)
+    raise FileNotFoundError(f"stair-bench's assets/ folder is missing beside {package}; reinstall the package")
+
+
+def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> None:
+    """Call `write(tmp)` and move tmp onto `path`, so readers never see a half-written file.
+
+    Several worker processes may build the same cache entry at once; each writes its own
+    temporary file and the last rename wins with identical content.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    tmp_path = pathlib.Path(tmp)
+    try:
+        write(tmp_path)
+        os.replace(tmp_path, path)
+    finally:
+        tmp_path.unlink(missing_ok=True)

@@ -1,0 +1,234 @@
+"""The dual-arm AgileX PiPER from MuJoCo Menagerie: loading, assembly on a table, names to ids.
+
+`build_platform_spec` attaches Menagerie's `agilex_piper` twice (prefixes `left/`, `right/`)
+to a table, adds a tool-centre site per arm, the primary camera and one wrist camera per arm,
+and returns an editable MjSpec that a task extends with its objects. `DualArm` resolves the
+names of a compiled model to ids once, so stepping code never looks names up.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+from typing import Literal
+
+import mujoco
+import numpy as np
+
+from stair_bench.errors import ConfigError, ModelNotFoundError
+from stair_bench.paths import asset_path
+from stair_bench.render_meshes import apply_lean_arm, lean_arm
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+MENAGERIE_NAME = "agilex_piper"
+ARM_SIDES: tuple[str, str] = ("left", "right")
+ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
+GRIPPER_JOINT = "joint7"  # joint8 mirrors it through Menagerie's equality constraint
+ACTUATORS_PER_ARM = 7
+CAMERAS = ("primary", "left_wrist", "right_wrist")
+RenderQuality = Literal["fast", "full"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraSpec:
+    name: str
+    parent: str  # body the camera is fixed to ("world" for the primary camera)
+    pos: tuple[float, float, float]
+    lookat: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fovy_deg: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Platform:
+    """The table, the arm mounts and the cameras, as written in assets/platform.toml."""
+
+    table_size: tuple[float, float, float]
+    table_center_x: float
+    table_rgba: tuple[float, float, float, float]
+    arm_base_pos: dict[str, tuple[float, float, float]]
+    tcp_pos: tuple[float, float, float]
+    cameras: tuple[CameraSpec, ...]
+
+
+@functools.lru_cache(maxsize=1)
+def load_platform() -> Platform:
+    with open(asset_path("platform.toml"), "rb") as f:
+        cfg = tomllib.load(f)
+    wrist = cfg["cameras"]["wrist"]
+    primary = cfg["cameras"]["primary"]
+    cameras = [
+        CameraSpec(
+            "primary",
+            "world",
+            tuple(primary["pos_m"]),
+            tuple(primary["lookat_m"]),
+            (0.0, 0.0, 1.0),
+            primary["fovy_deg"],
+        )
+    ]
+    for side in ARM_SIDES:
+        cameras.append(
+            CameraSpec(
+                f"{side}_wrist",
+                f"{side}/link6",
+                tuple(wrist["pos_m"]),
+                tuple(wrist["lookat_m"]),
+                tuple(wrist["up"]),
+                wrist["fovy_deg"],
+            )
+        )
+    return Platform(
+        table_size=tuple(cfg["table"]["size_m"]),
+        table_center_x=cfg["table"]["center_x_m"],
+        table_rgba=tuple(cfg["table"]["rgba"]),
+        arm_base_pos={side: tuple(cfg["arms"][side]["base_pos_m"]) for side in ARM_SIDES},
+        tcp_pos=tuple(cfg["tcp"]["pos_m"]),
+        cameras=tuple(cameras),
+    )
+
+
+def load_piper_spec() -> mujoco.MjSpec:
+    """Menagerie's single PiPER arm as an MjSpec, or a ModelNotFoundError saying how to get it."""
+    import mujoco_menagerie
+
+    try:
+        return mujoco_menagerie.get(MENAGERIE_NAME).spec("piper")
+    except (mujoco_menagerie.MenagerieError, OSError, ValueError) as e:
+        raise ModelNotFoundError(
+            f"The AgileX PiPER model ({MENAGERIE_NAME!r}) could not be loaded: {e}. "
+            "Set MENAGERIE_ROOT to the absolute path of a folder that holds agilex_piper/ "
+            "(an offline copy of MuJoCo Menagerie), or connect to the internet so "
+            "mujoco-menagerie can download it."
+        ) from None
+
+
+@functools.lru_cache(maxsize=1)
+def menagerie_model_id() -> str:
+    import mujoco_menagerie
+
+    return mujoco_menagerie.get(MENAGERIE_NAME).oid
+
+
+def look_at_xyaxes(pos: np.ndarray, target: np.ndarray, up: np.ndarray) -> list[float]:
+    """MuJoCo camera `xyaxes` for a camera at `pos` looking at `target` (it looks along -z)."""
+    forward = np.asarray(target, float) - np.asarray(pos, float)
+    forward /= np.linalg.norm(forward)
+    x = np.cross(forward, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise ConfigError(f"camera up vector {list(up)} is parallel to its viewing direction")
+    x /= np.linalg.norm(x)
+    y = np.cross(x, forward)
+    return [*x, *y]
+
+
+def _arm_spec(quality: RenderQuality) -> mujoco.MjSpec:
+    spec = load_piper_spec()
+    if quality == "fast":
+        apply_lean_arm(spec, lean_arm(spec, menagerie_model_id()))
+    elif quality != "full":
+        raise ConfigError(f"render_quality must be 'fast' or 'full', got {quality!r}")
+    return spec
+
+
+def build_platform_spec(render_quality: RenderQuality = "fast", timestep: float = 0.002) -> mujoco.MjSpec:
+    """Table, two PiPER arms, TCP sites and cameras, ready for a task to add its objects."""
+    platform = load_platform()
+    spec = mujoco.MjSpec()
+    spec.modelname = "stair_bench"
+    arm = _arm_spec(render_quality)
+    # Physics options as Menagerie sets them for the PiPER; attaching does not copy them.
+    spec.option.integrator = arm.option.integrator
+    spec.option.cone = arm.option.cone
+    spec.option.impratio = arm.option.impratio
+    spec.option.timestep = timestep
+    spec.compiler.degree = False
+    add_stage(spec, platform)
+    world = spec.worldbody
+    for side in ARM_SIDES:
+        frame = world.add_frame(pos=list(platform.arm_base_pos[side]))
+        child = arm if side == ARM_SIDES[0] else _arm_spec(render_quality)
+        frame.attach_body(child.body("base_link"), f"{side}/", "")
+        spec.body(f"{side}/link6").add_site(
+            name=f"{side}/tcp", pos=list(platform.tcp_pos), size=[0.004, 0, 0], rgba=[1, 0.2, 0.2, 0.8], group=4
+        )
+    for cam in platform.cameras:
+        if cam.parent != "world":  # the primary camera comes with the stage
+            _add_camera(spec.body(cam.parent), cam)
+    return spec
+
+
+def _add_camera(parent: mujoco.MjsBody, cam: CameraSpec) -> None:
+    parent.add_camera(
+        name=cam.name, pos=list(cam.pos), xyaxes=look_at_xyaxes(cam.pos, cam.lookat, cam.up), fovy=cam.fovy_deg
+    )
+
+
+def add_stage(spec: mujoco.MjSpec, platform: Platform) -> None:
+    """The table, lights and render settings: the scene before any robot or object."""
+    spec.visual.global_.offwidth = 1280
+    spec.visual.global_.offheight = 720
+    spec.visual.quality.shadowsize = 2048
+    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+    spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
+    world = spec.worldbody
+    world.add_light(name="top", pos=[0.3, 0.0, 1.6], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6], castshadow=True)
+    sx, sy, sz = platform.table_size
+    world.add_geom(
+        name="table",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[sx / 2, sy / 2, sz / 2],
+        pos=[platform.table_center_x, 0.0, -sz / 2],
+        rgba=list(platform.table_rgba),
+        friction=[0.8, 0.005, 0.0001],
+    )
+    _add_camera(world, next(c for c in platform.cameras if c.parent == "world"))
+
+
+class DualArm:
+    """Ids of the two arms in a compiled model, resolved once from their names."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.actuator_ids = np.array(
+            [model.actuator(f"{side}/{name}").id for side in ARM_SIDES for name in (*ARM_JOINTS, "gripper")]
+        )
+        joints = [f"{side}/{name}" for side in ARM_SIDES for name in (*ARM_JOINTS, GRIPPER_JOINT)]
+        self.qpos_adr = np.array([model.jnt_qposadr[model.joint(j).id] for j in joints])
+        self.qvel_adr = np.array([model.jnt_dofadr[model.joint(j).id] for j in joints])
+        self.tcp_site = {side: model.site(f"{side}/tcp").id for side in ARM_SIDES}
+        self.gripper_qpos_adr = np.array([model.jnt_qposadr[model.joint(f"{s}/{GRIPPER_JOINT}").id] for s in ARM_SIDES])
+        self.ctrl_low = model.actuator_ctrlrange[self.actuator_ids, 0].copy()
+        self.ctrl_high = model.actuator_ctrlrange[self.actuator_ids, 1].copy()
+        # Bodies of each arm (base to fingers), for contact and camera-visibility checks.
+        self.bodies = {
+            side: [b for b in range(model.nbody) if model.body(b).name.startswith(f"{side}/")] for side in ARM_SIDES
+        }
+        self.finger_bodies = {
+            side: [model.body(f"{side}/link7").id, model.body(f"{side}/link8").id] for side in ARM_SIDES
+        }
+        self.home_ctrl = np.concatenate([home_ctrl(), home_ctrl()])
+
+    def qpos(self, data: mujoco.MjData) -> np.ndarray:
+        """The 14 actuated coordinates (6 joints + finger slide per arm), in the action's units."""
+        return data.qpos[self.qpos_adr]
+
+    def gripper_width(self, data: mujoco.MjData) -> np.ndarray:
+        """Distance between the fingers of each arm [m] (each finger slides 0..35 mm)."""
+        return 2.0 * data.qpos[self.gripper_qpos_adr]
+
+    def tcp_pose(self, data: mujoco.MjData, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position [m] and rotation matrix (3x3) of one arm's tool centre point."""
+        site = self.tcp_site[side]
+        return data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
+
+
+@functools.lru_cache(maxsize=1)
+def home_ctrl() -> np.ndarray:
+    """Menagerie's 'home' posture of one arm (7 actuator targets); both arms start there."""
+    spec = load_piper_spec()  # keep the spec alive while its vector is copied out
+    return np.array(list(spec.key("home").ctrl), float)

@@ -1,0 +1,88 @@
+"""Videos: writing frames to MP4, and the short scene clip of `stair-bench video --task`."""
+
+from __future__ import annotations
+
+import pathlib
+from collections.abc import Iterable
+
+import numpy as np
+
+from stair_bench.errors import ConfigError
+from stair_bench.paths import atomic_write
+
+
+def write_video(path: str | pathlib.Path, frames: Iterable[np.ndarray], fps: int = 30) -> pathlib.Path:
+    """Encode uint8 RGB frames as H.264 MP4; written to a temporary file, then renamed."""
+    import imageio.v2 as imageio
+
+    path = pathlib.Path(path)
+    if path.suffix.lower() not in (".mp4", ".gif"):
+        raise ConfigError(f"video path must end in .mp4 or .gif, got {str(path)!r}")
+    frames = list(frames)
+    if not frames:
+        raise ConfigError("no frames to write")
+
+    def write(tmp: pathlib.Path) -> None:
+        kwargs = {"fps": fps}
+        if path.suffix.lower() == ".mp4":
+            kwargs.update(codec="libx264", macro_block_size=8, quality=7, format="FFMPEG")
+        with imageio.get_writer(tmp, **kwargs) as writer:
+            for frame in frames:
+                writer.append_data(_pad_to_blocks(frame))
+
+    atomic_write(path, write)
+    return path
+
+
+def _pad_to_blocks(frame: np.ndarray, block: int = 8) -> np.ndarray:
+    """Pad with black to a multiple of the codec's macro block, instead of rescaling."""
+    h, w = frame.shape[:2]
+    ph, pw = -h % block, -w % block
+    return np.pad(frame, ((0, ph), (0, pw), (0, 0))) if ph or pw else frame
+
+
+def side_by_side(images: list[np.ndarray], height: int) -> np.ndarray:
+    """Tile images in a row, each resized (nearest neighbour) to the same height."""
+    tiles = []
+    for img in images:
+        rows = np.linspace(0, img.shape[0] - 1, height).round().astype(int)
+        width = round(img.shape[1] * height / img.shape[0])
+        cols = np.linspace(0, img.shape[1] - 1, width).round().astype(int)
+        tiles.append(img[rows][:, cols])
+    return np.concatenate(tiles, axis=1)
+
+
+def scene_clip(
+    task: str, seed: int, seconds: float = 3.0, size: tuple[int, int] = (360, 640), progress: bool = True
+) -> list[np.ndarray]:
+    """Frames of a task scene while the task's arms trace a small circle through mink IK.
+
+    Shows the scene, its randomisation for `seed`, and all three cameras (primary view with the
+    wrist views beside it); the arms do not attempt the task (the demonstrators do that).
+    """
+    from tqdm import tqdm
+
+    from stair_bench.demos.ik import DualArmIK
+    from stair_bench.env import StairBenchEnv
+
+    env = StairBenchEnv(task, obs_mode="state", render_mode="rgb_array", render_size=size)
+    env.reset(seed=seed)
+    ik = DualArmIK()
+    home = env.robot.home_ctrl
+    ik.set_joints(np.concatenate([home[:6], home[7:13]]))
+    start = {side: ik.tcp_pose(side) for side in env.task.arms}
+    steps = round(seconds * env.metadata["render_fps"])
+    frames = []
+    for t in tqdm(range(steps), desc=f"video {task}", disable=not progress):
+        phase = 2 * np.pi * t / steps
+        for side, (pos, rot) in start.items():
+            ik.set_target(side, pos + 0.06 * np.array([np.sin(phase), np.cos(phase) - 1, -0.5 * np.sin(phase)]), rot)
+        joints = ik.step(sides=env.task.arms)
+        action = home.copy()
+        action[:6], action[7:13] = joints[:6], joints[6:]
+        action[[6, 13]] = 0.035 * (0.5 + 0.5 * np.cos(phase))  # open and close the grippers
+        env.step(action)
+        wrists = [env.render_camera(c) for c in ("left_wrist", "right_wrist")]
+        frames.append(side_by_side([env.render(), np.concatenate(wrists, axis=0)], size[0]))
+    env.close()
+    return frames

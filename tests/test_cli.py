@@ -1,0 +1,75 @@
+"""The `stair-bench` command: listing, errors as one line, the scene video, the bench."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import imageio.v2 as imageio
+import pytest
+
+from stair_bench.cli import main
+
+
+def run_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "stair_bench.cli", *args], capture_output=True, text=True, env=env or os.environ.copy()
+    )
+
+
+def test_tasks_json_lists_required_fields(capsys):
+    assert main(["tasks", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    row = next(r for r in rows if r["name"] == "lift_block")
+    assert row["env_id"] == "StairBench/LiftBlock-v0"
+    assert row["arms"] == 1 and row["level"] == "reference" and row["instruction"]
+
+
+def test_unknown_task_is_one_line_without_traceback():
+    out = run_cli("video", "--task", "stack_bowl", "x.mp4")
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0
+    assert "Unknown task 'stack_bowl'" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_missing_model_is_one_line(tmp_path):
+    env = os.environ.copy()
+    env["MENAGERIE_ROOT"] = str(tmp_path / "no_menagerie")
+    out = run_cli("video", "--task", "lift_block", str(tmp_path / "x.mp4"), env=env)
+    assert out.returncode == 2
+    assert "MENAGERIE_ROOT" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "x.mp4").exists()
+
+
+def test_view_without_display_says_so():
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    out = run_cli("view", "--task", "lift_block", env=env)
+    assert out.returncode == 2 and "no display" in out.stderr
+
+
+def test_video_writes_a_playable_clip(tmp_path):
+    path = tmp_path / "scene.mp4"
+    assert (
+        main(["video", "--task", "lift_block", "--seconds", "0.5", "--height", "72", "--width", "128", str(path)]) == 0
+    )
+    frames = list(imageio.get_reader(str(path), format="FFMPEG").iter_data())
+    assert len(frames) == 15
+    assert frames[0].shape[0] == 72 and frames[0].std() > 5
+
+
+def test_bench_json_has_every_figure(capsys):
+    assert main(["bench", "--json", "--seconds", "0.1", "--image-size", "32"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in (
+        "mj_step_per_s",
+        "env_step_per_s",
+        "env_overhead_ratio",
+        "render_fps_per_camera",
+        "empty_render_fps",
+        "render_ratio",
+        "ik_solves_per_s",
+    ):
+        assert out[key] > 0, key
+    assert out["env_overhead_ratio"] == pytest.approx(out["env_step_per_s"] * out["substeps"] / out["mj_step_per_s"])
