@@ -73,3 +73,14 @@ def test_bench_json_has_every_figure(capsys):
     ):
         assert out[key] > 0, key
     assert out["env_overhead_ratio"] == pytest.approx(out["env_step_per_s"] * out["substeps"] / out["mj_step_per_s"])
+
+
+@pytest.mark.slow
+def test_offline_without_menagerie_root_is_one_line(tmp_path):
+    """No MENAGERIE_ROOT and no internet: the download fails and the message says what to do."""
+    env = {k: v for k, v in os.environ.items() if k != "MENAGERIE_ROOT"}
+    env["MENAGERIE_CACHE_DIR"] = str(tmp_path / "menagerie_cache")
+    env["MENAGERIE_BASE_URL"] = "http://127.0.0.1:9"  # nothing listens there: fails fast, offline or not
+    out = run_cli("video", "--task", "lift_block", str(tmp_path / "x.mp4"), env=env)
+    assert out.returncode == 2
+    assert "MENAGERIE_ROOT" in out.stderr and "Traceback" not in out.stderr

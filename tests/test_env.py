@@ -148,3 +148,15 @@ def test_human_render_without_display(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(DisplayError, match="rgb_array"):
         StairBenchEnv("lift_block", render_mode="human")
+
+
+def test_scene_holds_still_under_the_home_targets():
+    """Gravity-compensated arms hold their posture and the block rests: nothing drifts."""
+    env = StairBenchEnv("lift_block", obs_mode="state")
+    _, info = env.reset(seed=0)
+    block0, tcp0 = info["object_poses"]["block"][:3].copy(), info["tcp_pos"].copy()
+    for _ in range(60):  # 2 s
+        *_, info = env.step(env.robot.home_ctrl)
+    assert np.linalg.norm(info["object_poses"]["block"][:3] - block0) < 1e-3
+    assert np.all(np.linalg.norm(info["tcp_pos"] - tcp0, axis=1) < 1e-3)
+    assert np.all(np.isfinite(env.data.qpos)) and np.abs(env.data.qvel).max() < 1e-3
