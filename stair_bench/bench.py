@@ -41,8 +41,13 @@ def empty_scene_model() -> mujoco.MjModel:
     return spec.compile()
 
 
-def run_bench(task: str = "lift_block", image_size: int = 128, seconds: float = 2.0) -> dict[str, object]:
-    """Measure the budgets of DESIGN.md on `task`; returns a flat JSON-able dict."""
+def run_bench(
+    task: str = "lift_block", image_size: int = 128, seconds: float = 2.0, render_quality: str = "fast"
+) -> dict[str, object]:
+    """Measure the budgets of DESIGN.md on `task`; returns a flat JSON-able dict.
+
+    `render_quality="full"` measures Menagerie's own meshes, for comparison.
+    """
     from stair_bench.demos.ik import DualArmIK
     from stair_bench.env import StairBenchEnv
     from stair_bench.rendering import CameraRig
@@ -50,9 +55,10 @@ def run_bench(task: str = "lift_block", image_size: int = 128, seconds: float = 
     results: dict[str, object] = {
         "task": task,
         "image_size": image_size,
+        "render_quality": render_quality,
         "machine": platform.processor() or platform.machine(),
     }
-    env = StairBenchEnv(task, obs_mode="state", image_size=image_size)
+    env = StairBenchEnv(task, obs_mode="state", image_size=image_size, render_quality=render_quality)
     env.reset(seed=0)
     model, data = env.model, env.data
     results["substeps"] = env.substeps
@@ -79,7 +85,7 @@ def run_bench(task: str = "lift_block", image_size: int = 128, seconds: float = 
     results["empty_render_fps"] = _rate(lambda: empty_rig.render(empty_data, "primary"), seconds)
     empty_rig.close()
     results["render_ratio"] = results["render_fps_per_camera"] / results["empty_render_fps"]
-    results["rgb_env_step_per_s"] = _rate(_rgb_stepper(task, image_size), seconds)
+    results["rgb_env_step_per_s"] = _rate(_rgb_stepper(task, image_size, render_quality), seconds)
 
     ik = DualArmIK()
     ik.set_joints(np.concatenate([env.robot.home_ctrl[:6], env.robot.home_ctrl[7:13]]))
@@ -101,11 +107,11 @@ def run_bench(task: str = "lift_block", image_size: int = 128, seconds: float = 
     return results
 
 
-def _rgb_stepper(task: str, image_size: int) -> Callable[[], object]:
+def _rgb_stepper(task: str, image_size: int, render_quality: str) -> Callable[[], object]:
     """env.step with all three cameras rendered: what data generation and rollouts pay."""
     from stair_bench.env import StairBenchEnv
 
-    env = StairBenchEnv(task, obs_mode="rgb", image_size=image_size)
+    env = StairBenchEnv(task, obs_mode="rgb", image_size=image_size, render_quality=render_quality)
     env.reset(seed=0)
     hold = env.robot.home_ctrl.astype(np.float32)
     return lambda: env.step(hold)
@@ -117,7 +123,10 @@ TARGETS = {"env_overhead_ratio": 0.9, "render_ratio": 0.3, "ik_solves_per_s": 10
 def format_bench(results: dict[str, object]) -> str:
     lines = []
     for key, value in results.items():
-        text = f"{value:,.3f}" if isinstance(value, float) else str(value)
+        if isinstance(value, float):
+            text = f"{value:,.0f}" if abs(value) >= 100 else f"{value:.4g}"
+        else:
+            text = str(value)
         target = TARGETS.get(key)
         mark = "" if target is None else f"   (target >= {target:g}: {'ok' if value >= target else 'BELOW'})"
         lines.append(f"{key:24s} {text}{mark}")

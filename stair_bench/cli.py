@@ -69,7 +69,7 @@ def cmd_view(args: argparse.Namespace) -> None:
 def cmd_bench(args: argparse.Namespace) -> None:
     from stair_bench.bench import format_bench, run_bench
 
-    results = run_bench(task=args.task, image_size=args.image_size, seconds=args.seconds)
+    results = run_bench(task=args.task, image_size=args.image_size, seconds=args.seconds, render_quality=args.quality)
     print(json.dumps(results, indent=2) if args.json else format_bench(results))
 
 
@@ -99,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="lift_block")
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
+    p.add_argument("--quality", choices=("fast", "full"), default="fast", help="render meshes to measure")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
     return parser
