@@ -227,8 +227,12 @@ class DualArm:
         return data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
 
 
-@functools.lru_cache(maxsize=1)
 def home_ctrl() -> np.ndarray:
     """Menagerie's 'home' posture of one arm (7 actuator targets); both arms start there."""
+    return np.array(_home_ctrl())
+
+
+@functools.lru_cache(maxsize=1)
+def _home_ctrl() -> tuple[float, ...]:
     spec = load_piper_spec()  # keep the spec alive while its vector is copied out
-    return np.array(list(spec.key("home").ctrl), float)
+    return tuple(spec.key("home").ctrl)
