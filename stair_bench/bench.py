@@ -14,7 +14,7 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
-from stair_bench.robot import CAMERAS, add_stage, load_platform
+from stair_bench.robot import CAMERAS, add_stage, arm_joints, load_platform
 
 
 def _rate(fn: Callable[[], object], seconds: float, warmup: int = 3) -> float:
@@ -88,7 +88,7 @@ def run_bench(
     results["rgb_env_step_per_s"] = _rate(_rgb_stepper(task, image_size, render_quality), seconds)
 
     ik = DualArmIK()
-    ik.set_joints(np.concatenate([env.robot.home_ctrl[:6], env.robot.home_ctrl[7:13]]))
+    ik.set_joints(arm_joints(env.robot.home_ctrl))
     rng = np.random.default_rng(0)
     targets = [
         {side: ik.tcp_pose(side)[0] + rng.uniform(-0.05, 0.05, 3) for side in ("left", "right")} for _ in range(16)

@@ -21,7 +21,7 @@ import numpy as np
 
 from stair_bench.errors import ConfigError, DisplayError, ShapeError, StairBenchError
 from stair_bench.rendering import CameraRig
-from stair_bench.robot import ARM_SIDES, CAMERAS, DualArm, RenderQuality, build_platform_spec
+from stair_bench.robot import ARM_SIDES, CAMERAS, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
 from stair_bench.tasks import Task, get_task
 from stair_bench.tasks.base import CONTROL_HZ
 
@@ -31,7 +31,6 @@ NO_DISPLAY = (
     "Use render_mode='rgb_array' or `stair-bench video` to record a clip instead."
 )
 ACTION_DIM = 14
-GRIPPER_INDEX = np.array([6, 13])  # the gripper entries of the 14-D action / qpos layout
 
 
 def _image_hw(size: int | tuple[int, int]) -> tuple[int, int]:

@@ -31,6 +31,9 @@ ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 GRIPPER_JOINT = "joint7"  # joint8 mirrors it through Menagerie's equality constraint
 ACTUATORS_PER_ARM = 7
 CAMERAS = ("primary", "left_wrist", "right_wrist")
+# The 14-D action / qpos layout: (6 joints + gripper) for the left arm, then the right.
+GRIPPER_INDEX = np.array([6, 13])
+ARM_JOINT_INDEX = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12])  # the 12 joints IK works on
 RenderQuality = Literal["fast", "full"]
 
 
@@ -225,6 +228,18 @@ class DualArm:
         """World position [m] and rotation matrix (3x3) of one arm's tool centre point."""
         site = self.tcp_site[side]
         return data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3).copy()
+
+
+def arm_joints(action: np.ndarray) -> np.ndarray:
+    """The 12 arm joint angles of a 14-D action (grippers dropped), as IK takes them."""
+    return np.asarray(action)[ARM_JOINT_INDEX]
+
+
+def with_arm_joints(action: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """A copy of a 14-D action with its 12 arm joints replaced (grippers kept)."""
+    out = np.array(action, float)
+    out[ARM_JOINT_INDEX] = joints
+    return out
 
 
 def home_ctrl() -> np.ndarray:

@@ -64,12 +64,13 @@ def scene_clip(
 
     from stair_bench.demos.ik import DualArmIK
     from stair_bench.env import StairBenchEnv
+    from stair_bench.robot import GRIPPER_INDEX, arm_joints, with_arm_joints
 
     env = StairBenchEnv(task, obs_mode="state", render_mode="rgb_array", render_size=size)
     env.reset(seed=seed)
     ik = DualArmIK()
     home = env.robot.home_ctrl
-    ik.set_joints(np.concatenate([home[:6], home[7:13]]))
+    ik.set_joints(arm_joints(home))
     start = {side: ik.tcp_pose(side) for side in env.task.arms}
     steps = round(seconds * env.metadata["render_fps"])
     frames = []
@@ -78,9 +79,8 @@ def scene_clip(
         for side, (pos, rot) in start.items():
             ik.set_target(side, pos + 0.06 * np.array([np.sin(phase), np.cos(phase) - 1, -0.5 * np.sin(phase)]), rot)
         joints = ik.step(sides=env.task.arms)
-        action = home.copy()
-        action[:6], action[7:13] = joints[:6], joints[6:]
-        action[[6, 13]] = 0.035 * (0.5 + 0.5 * np.cos(phase))  # open and close the grippers
+        action = with_arm_joints(home, joints)
+        action[GRIPPER_INDEX] = 0.035 * (0.5 + 0.5 * np.cos(phase))  # open and close the grippers
         env.step(action)
         wrists = [env.render_camera(c) for c in ("left_wrist", "right_wrist")]
         frames.append(side_by_side([env.render(), np.concatenate(wrists, axis=0)], size[0]))

@@ -10,6 +10,7 @@ import pytest
 from stair_bench.demos.ik import DualArmIK
 from stair_bench.env import StairBenchEnv
 from stair_bench.errors import ShapeError, UnknownNameError
+from stair_bench.robot import arm_joints, home_ctrl, with_arm_joints
 from tests.helpers import rotation_angle, tcp_rotation
 
 # Workspace of each arm: x forward from the bases, y across +-15 cm of its base, z above the
@@ -25,15 +26,9 @@ def ik() -> DualArmIK:
     return DualArmIK()
 
 
-def _home(env_home: np.ndarray) -> np.ndarray:
-    return np.concatenate([env_home[:6], env_home[7:13]])
-
-
 @pytest.mark.parametrize("yaw", [-45.0, 0.0, 45.0])
 def test_both_arms_reach_the_workspace(ik, yaw):
-    from stair_bench.robot import home_ctrl
-
-    home = np.concatenate([home_ctrl()[:6], home_ctrl()[:6]])
+    home = arm_joints(np.tile(home_ctrl(), 2))
     for x, dy, z in GRID:
         ik.set_joints(home)
         targets = {side: np.array([x, BASE_Y[side] + dy, z]) for side in BASE_Y}
@@ -49,7 +44,7 @@ def test_both_arms_reach_the_workspace(ik, yaw):
 
 
 def test_out_of_reach_target_stays_within_joint_limits(ik):
-    ik.set_joints(_home(np.zeros(14)))
+    ik.set_joints(np.zeros(12))
     ik.set_target("left", np.array([0.9, 0.25, 0.1]), tcp_rotation(0, 0))
     result = ik.solve(sides=("left",), max_iters=50)
     assert result.pos_error_m["left"] > 0.1  # it cannot get there...
@@ -62,13 +57,12 @@ def test_simulated_arm_tracks_ik_targets():
     env = StairBenchEnv("lift_block", obs_mode="state")
     env.reset(seed=0)
     ik = DualArmIK()
-    ik.set_joints(_home(env.robot.home_ctrl))
+    ik.set_joints(arm_joints(env.robot.home_ctrl))
     targets = {"left": np.array([0.32, 0.25, 0.1]), "right": np.array([0.3, -0.2, 0.15])}
     for side, pos in targets.items():
         ik.set_target(side, pos, tcp_rotation(-30, 10))
     joints = ik.solve().joints
-    action = env.robot.home_ctrl.copy()
-    action[:6], action[7:13] = joints[:6], joints[6:]
+    action = with_arm_joints(env.robot.home_ctrl, joints)
     for _ in range(60):
         *_, info = env.step(action)
     for i, side in enumerate(("left", "right")):

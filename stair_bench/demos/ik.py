@@ -13,7 +13,7 @@ import mink
 import numpy as np
 
 from stair_bench.errors import ShapeError, UnknownNameError
-from stair_bench.robot import ARM_JOINTS, ARM_SIDES, GRIPPER_JOINT, build_platform_spec
+from stair_bench.robot import ARM_JOINTS, ARM_SIDES, build_platform_spec
 
 #: QP solver used by mink (daqp: small dense QPs, fastest here).
 QP_SOLVER = "daqp"
@@ -52,10 +52,6 @@ class DualArmIK:
         self.damping = damping
         names = [f"{side}/{j}" for side in ARM_SIDES for j in ARM_JOINTS]
         self._arm_qpos = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in names])
-        self._arm_dof = np.array([self.model.jnt_dofadr[self.model.joint(n).id] for n in names])
-        self._gripper_qpos = np.array(
-            [self.model.jnt_qposadr[self.model.joint(f"{s}/{GRIPPER_JOINT}").id] for s in ARM_SIDES]
-        )
         self.lower = self.model.jnt_range[[self.model.joint(n).id for n in names], 0].copy()
         self.upper = self.model.jnt_range[[self.model.joint(n).id for n in names], 1].copy()
 
