@@ -129,6 +129,10 @@ class StairBenchEnv(gym.Env):
         self.data.ctrl[self._act] = self.robot.home_ctrl
         self.task.initialize_episode(self.data, self.np_random)
         mujoco.mj_forward(self.model, self.data)
+        settle = round(self.task.settle_time / self.model.opt.timestep)
+        if settle:
+            mujoco.mj_step(self.model, self.data, nstep=settle)
+            self.data.time = 0.0
         evaluation = self.task.evaluate(self.data)
         return self._observation(), self._info(evaluation)
 

@@ -57,6 +57,10 @@ class Platform:
     arm_base_pos: dict[str, tuple[float, float, float]]
     tcp_pos: tuple[float, float, float]
     cameras: tuple[CameraSpec, ...]
+    gripper_kp: float
+    gripper_kv: float
+    gripper_force_limit: float
+    finger_damping: float
 
 
 @functools.lru_cache(maxsize=1)
@@ -93,6 +97,10 @@ def load_platform() -> Platform:
         arm_base_pos={side: tuple(cfg["arms"][side]["base_pos_m"]) for side in ARM_SIDES},
         tcp_pos=tuple(cfg["tcp"]["pos_m"]),
         cameras=tuple(cameras),
+        gripper_kp=cfg["gripper"]["kp_n_per_m"],
+        gripper_kv=cfg["gripper"]["kv_n_s_per_m"],
+        gripper_force_limit=cfg["gripper"]["force_limit_n"],
+        finger_damping=cfg["gripper"]["finger_damping_n_s_per_m"],
     )
 
 
@@ -136,7 +144,20 @@ def _arm_spec(quality: RenderQuality) -> mujoco.MjSpec:
         apply_lean_arm(spec, lean_arm(spec, menagerie_model_id()))
     elif quality != "full":
         raise ConfigError(f"render_quality must be 'fast' or 'full', got {quality!r}")
+    _set_gripper_servo(spec, load_platform())
     return spec
+
+
+def _set_gripper_servo(spec: mujoco.MjSpec, platform: Platform) -> None:
+    """Servo force = kp (target - q) - kv qdot, clipped to +-force limit; damped fingers (platform.toml)."""
+    for joint in (GRIPPER_JOINT, "joint8"):
+        spec.joint(joint).damping = [platform.finger_damping, 0.0, 0.0]
+    act = spec.actuator("gripper")
+    kp, kv = platform.gripper_kp, platform.gripper_kv
+    act.gainprm[0] = kp
+    act.biasprm[:3] = [0.0, -kp, -kv]
+    act.forcerange = [-platform.gripper_force_limit, platform.gripper_force_limit]
+    act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
 
 
 def build_platform_spec(render_quality: RenderQuality = "fast", timestep: float = 0.002) -> mujoco.MjSpec:

@@ -34,6 +34,14 @@ def paper_tasks() -> list[type[Task]]:
 
 
 # Importing the task modules registers them.
-from stair_bench.tasks import lift_block  # noqa: E402, F401
+from stair_bench.tasks import (  # noqa: E402, F401
+    coin_into_safe,
+    insert_flowers,
+    insert_pen_cap,
+    lift_block,
+    open_lock,
+    stack_bowls,
+    stack_lego,
+)
 
 __all__ = ["LEVELS", "TASKS", "Evaluation", "Task", "get_task", "paper_tasks", "register"]

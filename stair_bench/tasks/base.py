@@ -16,11 +16,41 @@ from typing import ClassVar, Literal
 import mujoco
 import numpy as np
 
-from stair_bench.robot import DualArm
+from stair_bench.robot import DualArm, load_platform
 
 Level = Literal["easy", "middle", "hard", "reference"]
 LEVELS: tuple[str, ...] = ("easy", "middle", "hard")
 CONTROL_HZ = 30
+
+
+@dataclasses.dataclass(frozen=True)
+class Grip:
+    """An object held in one gripper, and how: what state construction and plans need."""
+
+    side: str
+    body: str
+    tcp_in_object: np.ndarray  # (4, 4) TCP pose in the object's frame while held
+    width: float  # object thickness between the finger pads [m]
+
+
+@dataclasses.dataclass(frozen=True)
+class Insertion:
+    """The task's decisive motion, in the target's terms.
+
+    The contact-fidelity tests drive the real arm through it (aligned, and offset by twice the
+    clearance), and the scripted plans build their alignment segment on it.
+    """
+
+    grip: Grip
+    goal: np.ndarray  # (4, 4) world pose of the held object once placed / fully inserted
+    approach: np.ndarray  # (3,) world unit vector of the final motion (e.g. straight down)
+    start_distance: float  # [m] before the goal along `approach`, where the final motion starts
+    clearance: float  # [m] the tightest lateral clearance at the target
+    offset_dir: np.ndarray  # (3,) world unit vector in which that clearance is tightest
+    done: str  # the key condition that turns true once the object is in / placed
+    overshoot: float = 0.005  # [m] the push commands this far past the goal
+    support: Grip | None = None  # an object the other arm holds still meanwhile
+    support_pose: np.ndarray | None = None  # (4, 4) its world pose
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +78,12 @@ class Task(abc.ABC):
     physics_substeps: ClassVar[int] = 17
     #: The figures that make the task hard (clearances, depths, angles), for docs and `tasks`.
     tolerances: ClassVar[dict[str, float]] = {}
+    #: States `construct` can build: "solved*" ones are successes once settled, the rest are
+    #: near misses that must not be.
+    constructed_states: ClassVar[tuple[str, ...]] = ("solved",)
+    #: Seconds of physics run at reset, arms holding home, so objects placed by
+    #: `initialize_episode` come to rest (a flower leaning in its holder) before step 0.
+    settle_time: ClassVar[float] = 0.0
 
     def __init__(self) -> None:
         self.model: mujoco.MjModel | None = None
@@ -96,6 +132,16 @@ class Task(abc.ABC):
     def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """World pose of each task object: (7,) position [m] + quaternion (w, x, y, z)."""
 
+    def insertion(self, data: mujoco.MjData) -> Insertion:
+        """The decisive motion from this state's object poses (see `Insertion`). Every paper
+        task defines it; the contact-fidelity tests and scripted plans need it."""
+        raise NotImplementedError(f"task {self.name!r} defines no insertion")
+
+    def construct(self, data: mujoco.MjData, state: str) -> None:
+        """Set the objects' qpos to one of `constructed_states` (for tests and tools only:
+        never during an episode). Arms stay where they are. Every paper task defines it."""
+        raise NotImplementedError(f"task {self.name!r} constructs no states")
+
 
 # --- shared helpers for tasks ----------------------------------------------------------------
 def free_joint_qpos(model: mujoco.MjModel, body: str) -> int:
@@ -129,6 +175,63 @@ class ContactProbe:
                 elif g2 in geoms:
                     out.add(body_of[g1])
         return out
+
+
+def pose_matrix(pos, quat) -> np.ndarray:
+    """(4, 4) homogeneous transform from a position and a (w, x, y, z) quaternion."""
+    t = np.eye(4)
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(quat, float))
+    t[:3, :3] = m.reshape(3, 3)
+    t[:3, 3] = pos
+    return t
+
+
+def matrix_quat(rot: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) quaternion of a 3x3 rotation matrix."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(rot, float).ravel())
+    return q
+
+
+def body_pose(data: mujoco.MjData, body: int) -> np.ndarray:
+    """(4, 4) world pose of a body."""
+    t = np.eye(4)
+    t[:3, :3] = data.xmat[body].reshape(3, 3)
+    t[:3, 3] = data.xpos[body]
+    return t
+
+
+def set_free_pose(data: mujoco.MjData, qpos_adr: int, pose: np.ndarray) -> None:
+    """Write a (4, 4) world pose into a free joint's qpos."""
+    data.qpos[qpos_adr : qpos_adr + 3] = pose[:3, 3]
+    data.qpos[qpos_adr + 3 : qpos_adr + 7] = matrix_quat(pose[:3, :3])
+
+
+def tilt_angle(rot: np.ndarray, axis: int = 2) -> float:
+    """Angle [rad] between a body axis (default z) and world z."""
+    return float(np.arccos(np.clip(rot[2, axis], -1.0, 1.0)))
+
+
+def heading_from_base(side: str, xy) -> float:
+    """Direction [rad] from an arm's base to a point on the table, about world z."""
+    base = load_platform().arm_base_pos[side]
+    return float(np.arctan2(xy[1] - base[1], xy[0] - base[0]))
+
+
+def tilted_down(heading: float, yaw: float = 0.0, pitch: float = np.deg2rad(-30.0)) -> np.ndarray:
+    """TCP rotation of a gripper pointing at the table with its tip tilted away from the arm's
+    base along `heading` (the PiPER's wrist reaches the table this way, see DESIGN), turned
+    by `yaw` about its own axis. At yaw 0 the fingers close across the heading."""
+    down = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+    c, s = np.cos(pitch), np.sin(pitch)
+    ry = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return _rz(heading) @ ry @ down @ _rz(yaw)
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def yaw_quat(yaw: float) -> np.ndarray:

@@ -1,0 +1,170 @@
+"""Driving an env's arms to TCP poses through mink IK, one control step at a time.
+
+`TcpServo.move` interpolates each arm's TCP from where it was last commanded to a target pose
+and turns every intermediate pose into the 14-D joint target the env takes, so what moves the
+objects is always the arm's actuators. `stage_grip` builds a state with an object already in a
+gripper, for tests and tools that study one phase of a task (never used inside an episode).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stair_bench.demos.ik import DualArmIK
+from stair_bench.robot import ARM_SIDES, GRIPPER_INDEX, arm_joints, with_arm_joints
+from stair_bench.tasks.base import Grip, free_joint_qpos, set_free_pose
+
+SIDE_INDEX = {side: i for i, side in enumerate(ARM_SIDES)}
+
+
+def _slerp_rot(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    qa, qb, q = np.zeros(4), np.zeros(4), np.zeros(4)
+    mujoco.mju_mat2Quat(qa, a.ravel())
+    mujoco.mju_mat2Quat(qb, b.ravel())
+    if qa @ qb < 0:
+        qb = -qb
+    q = (1 - s) * qa + s * qb  # nlerp: fine for the small steps of one control period
+    q /= np.linalg.norm(q)
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, q)
+    return m.reshape(3, 3)
+
+
+class TcpServo:
+    """Commands an env (a StairBenchEnv, unwrapped) through TCP poses.
+
+    IK runs on the commanded configuration, so a blocked arm keeps pushing with the force its
+    position servos build up, as a real position-controlled arm does. The PiPER's servos lag
+    their targets by millimetres (joint friction against low wrist gains), so `move` adds an
+    integral correction: the measured TCP error is fed back into the IK target, bounded by
+    `max_correction` so that a blocked arm does not wind up.
+    """
+
+    gain = 0.3  # fraction of the measured error added to the correction per control step
+    max_correction = (0.008, np.deg2rad(4.0))  # (m, rad)
+
+    def __init__(self, env) -> None:
+        self.env = env
+        self.ik = DualArmIK()
+        self.action = env.unwrapped.data.ctrl[env.unwrapped.robot.actuator_ids].copy()
+        self.ik.set_joints(arm_joints(self.action))
+        self.commanded = {side: self._pose(*self.ik.tcp_pose(side)) for side in ARM_SIDES}
+        self._reset_correction()
+
+    def _reset_correction(self) -> None:
+        self.correction = {side: (np.zeros(3), np.zeros(3)) for side in ARM_SIDES}
+        self.tracked: dict[str, tuple[int, np.ndarray]] = {}
+
+    def track(self, grip: Grip) -> None:
+        """Correct that arm on the held object's pose rather than its TCP's, as a teleoperator
+        aligns the key, not the wrist: slip in the grip is corrected too."""
+        env = self.env.unwrapped
+        self.tracked[grip.side] = (env.model.body(grip.body).id, grip.tcp_in_object)
+
+    def _update_correction(self, side: str) -> None:
+        env = self.env.unwrapped
+        if side in self.tracked:
+            body, tcp_in_object = self.tracked[side]
+            obj = np.eye(4)
+            obj[:3, :3], obj[:3, 3] = env.data.xmat[body].reshape(3, 3), env.data.xpos[body]
+            virtual = obj @ tcp_in_object
+            pos, rot = virtual[:3, 3], virtual[:3, :3]
+        else:
+            pos, rot = env.robot.tcp_pose(env.data, side)
+        cmd = self.commanded[side]
+        dp, dr = self.correction[side]
+        dp = dp + self.gain * (cmd[:3, 3] - pos)
+        dr = dr + self.gain * Rotation.from_matrix(cmd[:3, :3] @ rot.T).as_rotvec()
+        lim_p, lim_r = self.max_correction
+        dp *= min(1.0, lim_p / max(np.linalg.norm(dp), 1e-12))
+        dr *= min(1.0, lim_r / max(np.linalg.norm(dr), 1e-12))
+        self.correction[side] = (dp, dr)
+
+    def _set_ik_target(self, side: str, pose: np.ndarray, correct: bool) -> None:
+        if correct:
+            dp, dr = self.correction[side]
+            self.ik.set_target(side, pose[:3, 3] + dp, Rotation.from_rotvec(dr).as_matrix() @ pose[:3, :3])
+        else:
+            self.ik.set_target(side, pose[:3, 3], pose[:3, :3])
+
+    @staticmethod
+    def _pose(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        t = np.eye(4)
+        t[:3, :3], t[:3, 3] = rot, pos
+        return t
+
+    def sync(self) -> None:
+        """Adopt the env's current actuator targets as the commanded state."""
+        self.action = self.env.unwrapped.data.ctrl[self.env.unwrapped.robot.actuator_ids].copy()
+        self.ik.set_joints(arm_joints(self.action))
+        self.commanded = {side: self._pose(*self.ik.tcp_pose(side)) for side in ARM_SIDES}
+        self._reset_correction()
+
+    def solve(self, targets: dict[str, np.ndarray], iters: int = 200) -> np.ndarray:
+        """12 joint angles reaching the TCP targets (others held), from the commanded posture."""
+        for side, pose in targets.items():
+            self.ik.set_target(side, pose[:3, 3], pose[:3, :3])
+        for side in ARM_SIDES:
+            if side not in targets:
+                self.ik.set_target(side, *self.ik.tcp_pose(side))
+        return self.ik.solve(sides=ARM_SIDES, max_iters=iters).joints
+
+    def move(
+        self,
+        targets: dict[str, np.ndarray],
+        steps: int,
+        gripper: dict[str, float] | None = None,
+        callback=None,
+        correct: bool = True,
+    ) -> None:
+        """Move the TCPs of `targets` linearly to their (4, 4) poses over `steps` control steps
+        (the other arm holds its commanded pose)."""
+        start = {side: self.commanded[side].copy() for side in targets}
+        for side, value in (gripper or {}).items():
+            self.action[GRIPPER_INDEX[SIDE_INDEX[side]]] = value
+        for k in range(1, steps + 1):
+            s = k / steps
+            for side, goal in targets.items():
+                pose = np.eye(4)
+                pose[:3, 3] = (1 - s) * start[side][:3, 3] + s * goal[:3, 3]
+                pose[:3, :3] = _slerp_rot(start[side][:3, :3], goal[:3, :3], s)
+                self.commanded[side] = pose
+            for side in ARM_SIDES:
+                if correct:
+                    self._update_correction(side)
+                self._set_ik_target(side, self.commanded[side], correct)
+            for _ in range(3):
+                joints = self.ik.step()
+            self.action = with_arm_joints(self.action, joints)
+            self.env.step(self.action.astype(np.float32))
+            if callback is not None:
+                callback(self.env.unwrapped.data)
+
+    def hold(self, steps: int, gripper: dict[str, float] | None = None, callback=None, correct: bool = True) -> None:
+        """Keep the commanded pose for `steps` control steps (optionally changing the grippers)."""
+        self.move({}, steps, gripper, callback, correct)
+
+    def stage_grip(self, grip: Grip, object_pose: np.ndarray) -> None:
+        """Put `grip.body` at `object_pose` with the arm's fingers closed on it (state setting,
+        for tests and tools). Run `hold` afterwards to let the squeeze build."""
+        env = self.env.unwrapped
+        data, robot = env.data, env.robot
+        tcp = object_pose @ grip.tcp_in_object
+        joints = self.solve({grip.side: tcp})
+        self.action = with_arm_joints(self.action, joints)
+        i = SIDE_INDEX[grip.side]
+        self.action[GRIPPER_INDEX[i]] = 0.0
+        arm = slice(7 * i, 7 * i + 6)
+        data.qpos[robot.qpos_adr[arm]] = self.action[arm]
+        half = grip.width / 2 + 2e-4  # fingers just touching; the servo squeezes from here
+        data.qpos[robot.gripper_qpos_adr[i]] = half
+        data.qpos[env.model.jnt_qposadr[env.model.joint(f"{grip.side}/joint8").id]] = -half
+        data.ctrl[robot.actuator_ids] = self.action
+        set_free_pose(data, free_joint_qpos(env.model, env.model.body(grip.body).name), object_pose)
+        data.qvel[:] = 0
+        mujoco.mj_forward(env.model, data)
+        self.ik.set_joints(arm_joints(self.action))
+        self.commanded[grip.side] = self._pose(*self.ik.tcp_pose(grip.side))
+        self.correction[grip.side] = (np.zeros(3), np.zeros(3))

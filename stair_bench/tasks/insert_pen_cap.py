@@ -1,0 +1,223 @@
+"""InsertPenCap (paper Sec. 4.1 and Fig. 1, middle, two arms): cap the pen.
+
+Task description
+    A pen stands in a pen cup in front of the left arm; its cap stands open end down in
+    front of the right arm. The left arm lifts the pen out and holds it upright between the
+    arms; the right arm picks the cap, brings it over the pen, pushes it on and lets go.
+Objects
+    Pen: 10 mm across, 140 mm long, rounded end (~12 g). Cap: 38 mm long, bore 11.2 mm across
+    and 35 mm deep, 1.5 mm wall (~3 g): a ring of 16 boxes whose inner faces are the bore, and
+    a closed roof. Pen cup: 14 mm bore, 30 mm deep, heavy foot.
+Tolerances (middle: millimetres)
+    Radial clearance 0.6 mm; the pen's rounded end (5 mm radius) leads the cap in from up to
+    ~5 mm off axis; past ~2 deg the cap jams on the 0.6 mm clearance before it is fully on.
+    Success asks for 15 mm overlap with the axes within 5 deg.
+Randomisation
+    Pen cup centre x in [0.26, 0.32] m, y in [0.14, 0.20] m; cap x in [0.28, 0.34] m,
+    y in [-0.20, -0.14] m; both at any yaw. The pen leans to rest in its cup during reset.
+Success
+    The cap is on the pen: its bore around the pen's axis, >= 15 mm of overlap, axes within
+    5 deg; the right gripper has let go and the cap is at rest on the pen.
+Alignment phase
+    The cap's mouth is within 25 mm (across the pen axis) and 40 mm (along it) of the pen's
+    end, or the cap touches the pen.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import mujoco
+import numpy as np
+
+from stair_bench.tasks import register
+from stair_bench.tasks.base import (
+    ContactProbe,
+    Evaluation,
+    Grip,
+    Insertion,
+    Task,
+    body_pose,
+    free_joint_qpos,
+    heading_from_base,
+    pose_matrix,
+    set_free_pose,
+    tilted_down,
+    yaw_quat,
+)
+from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
+
+PEN_R, PEN_LEN = 0.005, 0.140
+CAP_BORE, CAP_WALL, CAP_DEPTH, CAP_LEN = 0.0056, 0.0015, 0.035, 0.038
+CUP_R, CUP_FOOT, CUP_TOP = 0.007, 0.006, 0.036
+CUP_X, CUP_Y = (0.26, 0.32), (0.14, 0.20)
+CAP_X, CAP_Y = (0.28, 0.34), (-0.20, -0.14)
+MEET = np.array([0.32, 0.0, 0.03])  # where the left arm holds the pen's bottom end
+OVERLAP = 0.015
+GOAL_OVERLAP = 0.025
+COAXIAL_TOL = np.deg2rad(5.0)
+PEN_GRASP = 0.065  # left TCP above the pen's bottom
+CAP_GRASP = 0.026  # right TCP above the cap's mouth
+REST_SPEED = 0.01
+
+
+@register
+class InsertPenCap(Task):
+    name = "insert_pen_cap"
+    env_name = "InsertPenCap"
+    level = "middle"
+    arms = ("left", "right")
+    instruction = "put the cap on the pen"
+    max_episode_steps = 450
+    settle_time = 1.0
+    tolerances: ClassVar[dict[str, float]] = {
+        "radial_clearance_mm": (CAP_BORE - PEN_R) * 1000,
+        "lead_in_mm": PEN_R * 1000,
+        "overlap_mm": OVERLAP * 1000,
+        "coaxial_tolerance_deg": float(np.rad2deg(COAXIAL_TOL)),
+    }
+    constructed_states = ("solved", "cap_beside", "cap_lying")
+
+    def build(self, spec: mujoco.MjSpec) -> None:
+        pen = spec.worldbody.add_body(name="pen")
+        pen.add_freejoint(name="pen_free")
+        part = Part(spec, pen, "pen", PLASTIC, (0.95, 0.95, 0.92, 1.0))
+        part.capsule(PEN_R, (PEN_LEN - 2 * PEN_R) / 2, pos=(0, 0, PEN_LEN / 2))
+        part.finish()
+
+        cap = spec.worldbody.add_body(name="cap")
+        cap.add_freejoint(name="cap_free")
+        part = Part(spec, cap, "cap", PLASTIC, (0.1, 0.25, 0.75, 1.0))
+        part.ring(CAP_BORE, CAP_WALL, 0.0, CAP_DEPTH)
+        part.cylinder(CAP_BORE + CAP_WALL, (CAP_LEN - CAP_DEPTH) / 2, pos=(0, 0, (CAP_LEN + CAP_DEPTH) / 2))
+        part.box((0.0015, 0.002, 0.012), pos=(CAP_BORE + CAP_WALL + 0.0015, 0, CAP_LEN - 0.014), collide=False)
+        part.finish()
+
+        cup = spec.worldbody.add_body(name="pen_cup")
+        cup.add_freejoint(name="pen_cup_free")
+        part = Part(spec, cup, "pen_cup", CERAMIC, (0.35, 0.35, 0.38, 1.0))
+        part.cylinder(0.03, CUP_FOOT / 2, pos=(0, 0, CUP_FOOT / 2))
+        part.ring(CUP_R, 0.004, CUP_FOOT, CUP_TOP, pieces=12)
+        part.finish()
+
+    def bind(self, model, robot) -> None:
+        super().bind(model, robot)
+        self._pen, self._cap, self._cup = (model.body(n).id for n in ("pen", "cap", "pen_cup"))
+        self._qpos = {n: free_joint_qpos(model, n) for n in ("pen", "cap", "pen_cup")}
+        self._dof = {n: int(model.jnt_dofadr[model.body_jntadr[model.body(n).id]]) for n in ("pen", "cap")}
+        self._cap_contacts = ContactProbe(model, [self._cap])
+        self._pen_contacts = ContactProbe(model, [self._pen])
+        self._left = set(robot.finger_bodies["left"])
+        self._right = set(robot.finger_bodies["right"])
+
+    def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        cup = np.array([rng.uniform(*CUP_X), rng.uniform(*CUP_Y), 0.0])
+        cap = np.array([rng.uniform(*CAP_X), rng.uniform(*CAP_Y), 0.0])
+        set_free_pose(data, self._qpos["pen_cup"], pose_matrix(cup, yaw_quat(rng.uniform(-np.pi, np.pi))))
+        set_free_pose(data, self._qpos["cap"], pose_matrix(cap, yaw_quat(rng.uniform(-np.pi, np.pi))))
+        pen = cup + np.array([0, 0, CUP_FOOT + 0.0005])
+        set_free_pose(data, self._qpos["pen"], pose_matrix(pen, yaw_quat(rng.uniform(-np.pi, np.pi))))
+
+    # --- geometry of the goal -------------------------------------------------------------
+    def _mouth_error(self, data: mujoco.MjData) -> np.ndarray:
+        """The cap's mouth centre relative to the pen's end, in the pen's frame (z along it)."""
+        rot_p = data.xmat[self._pen].reshape(3, 3)
+        tip = data.xpos[self._pen] + rot_p[:, 2] * PEN_LEN
+        return rot_p.T @ (data.xpos[self._cap] - tip)
+
+    def _axis_angle(self, data: mujoco.MjData) -> float:
+        a, b = data.xmat[self._pen].reshape(3, 3)[:, 2], data.xmat[self._cap].reshape(3, 3)[:, 2]
+        return float(np.arccos(np.clip(a @ b, -1, 1)))
+
+    def _overlap(self, data: mujoco.MjData) -> float:
+        """How far the pen reaches into the bore [m]; 0 unless the mouth is around the pen."""
+        d = self._mouth_error(data)
+        if np.hypot(d[0], d[1]) > CAP_BORE or d[2] > 0:
+            return 0.0
+        return float(-d[2])
+
+    # --- state queries --------------------------------------------------------------------
+    def key_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
+        cap_touch = self._cap_contacts.touching(data)
+        pen_touch = self._pen_contacts.touching(data)
+        overlap = self._overlap(data)
+        return {
+            "pen_grasped": self._left <= pen_touch,
+            "cap_grasped": self._right <= cap_touch,
+            "contact": self._pen in cap_touch,
+            "entered": overlap > 0.002,
+            "capped": overlap >= OVERLAP and self._axis_angle(data) < COAXIAL_TOL,
+        }
+
+    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+        overlap = self._overlap(data)
+        relative = (
+            data.qvel[self._dof["cap"] : self._dof["cap"] + 3] - data.qvel[self._dof["pen"] : self._dof["pen"] + 3]
+        )
+        cond = {
+            "overlap": overlap >= OVERLAP,
+            "coaxial": bool(self._axis_angle(data) < COAXIAL_TOL),
+            "released": not (self._right & self._cap_contacts.touching(data)),
+            "at_rest": float(np.linalg.norm(relative)) < REST_SPEED,
+        }
+        return Evaluation(all(cond.values()), cond)
+
+    def in_alignment(self, data: mujoco.MjData) -> bool:
+        if self._pen in self._cap_contacts.touching(data):
+            return True
+        d = self._mouth_error(data)
+        return bool(np.hypot(d[0], d[1]) < 0.025 and -0.002 < d[2] < 0.04)
+
+    def pose_error(self, data: mujoco.MjData) -> np.ndarray:
+        return np.array([*self._mouth_error(data), self._axis_angle(data)])
+
+    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        return {name: data.qpos[adr : adr + 7].copy() for name, adr in self._qpos.items()}
+
+    # --- decisive motion and constructed states ---------------------------------------------
+    def pen_grip(self) -> Grip:
+        """The left arm holds the pen upright at MEET, fingers across its axis."""
+        pen = pose_matrix(MEET, [1, 0, 0, 0])
+        tcp = np.eye(4)
+        tcp[:3, :3] = tilted_down(heading_from_base("left", MEET[:2]))
+        tcp[:3, 3] = MEET + np.array([0, 0, PEN_GRASP])
+        return Grip("left", "pen", np.linalg.inv(pen) @ tcp, width=2 * PEN_R)
+
+    def insertion(self, data: mujoco.MjData) -> Insertion:
+        pen = body_pose(data, self._pen)
+        axis = pen[:3, 2]
+        goal = pen.copy()
+        goal[:3, 3] = pen[:3, 3] + axis * (PEN_LEN - GOAL_OVERLAP)
+        tcp = np.eye(4)
+        tcp[:3, :3] = tilted_down(heading_from_base("right", goal[:2, 3]))
+        tcp[:3, 3] = goal[:3, 3] + axis * CAP_GRASP
+        return Insertion(
+            grip=Grip("right", "cap", np.linalg.inv(goal) @ tcp, width=2 * (CAP_BORE + CAP_WALL)),
+            goal=goal,
+            approach=-axis,
+            start_distance=0.03,
+            clearance=CAP_BORE - PEN_R + PEN_R,  # radial clearance plus the rounded end's lead-in
+            offset_dir=np.array([1.0, 0.0, 0.0]),
+            done="capped",
+            support=self.pen_grip(),
+            support_pose=pose_matrix(MEET, [1, 0, 0, 0]),
+        )
+
+    def construct(self, data: mujoco.MjData, state: str) -> None:
+        cup = body_pose(data, self._cup)
+        pen_pose = pose_matrix(cup[:3, 3] + np.array([0, 0, CUP_FOOT + 0.0005]), [1, 0, 0, 0])
+        set_free_pose(data, self._qpos["pen"], pen_pose)
+        cap = self._qpos["cap"]
+        if state == "solved":  # the capped pen standing in its cup
+            seat = pen_pose.copy()
+            seat[:3, 3] += np.array([0, 0, PEN_LEN - CAP_DEPTH + 0.0005])
+            set_free_pose(data, cap, seat)
+        elif state == "cap_beside":  # standing on the table against the cup
+            set_free_pose(data, cap, pose_matrix(cup[:3, 3] + np.array([0, -0.03 - 0.0075, 0]), [1, 0, 0, 0]))
+        elif state == "cap_lying":  # lying on the table next to the cup, mouth towards the pen
+            pose = np.eye(4)
+            pose[:3, :3] = [[0, 0, 1.0], [1.0, 0, 0], [0, 1.0, 0]]
+            pose[:3, 3] = cup[:3, 3] + np.array([-0.075, -0.04, CAP_BORE + CAP_WALL + 0.0005])
+            set_free_pose(data, cap, pose)
+        else:
+            raise ValueError(f"unknown state {state!r}; {self.name} builds {self.constructed_states}")

@@ -1,0 +1,201 @@
+"""StackBowls (paper Sec. 4.1, easy): put the small bowl into the large one.
+
+Task description
+    Two ceramic bowls stand on the table in front of the right arm. The right arm grips the
+    small bowl by its rim wall, carries it over the large bowl, lowers it in and lets go.
+Objects
+    Large bowl: floor radius 55 mm, rim radius 75 mm, 50 mm tall, 4 mm walls (~0.3 kg).
+    Small bowl: floor radius 35 mm, rim radius 47 mm, 40 mm tall, 5 mm melamine walls (~0.07 kg).
+    Collision: a floor disc and a ring of 16 boxes per wall whose inner faces are the wall.
+Tolerances (coarse, centimetres)
+    The small bowl lies flat in the large one for any centre offset up to 15 mm (the gap
+    between the small foot and the large wall); success asks for 15 mm. Tilt up to 8 deg.
+Randomisation
+    Large bowl centre x in [0.30, 0.36] m, y in [-0.17, -0.12] m; small bowl x in
+    [0.26, 0.34] m, y in [-0.37, -0.31] m; both at any yaw (they are round).
+Success
+    The small bowl rests flat inside the large one (its bottom on the large floor, centres
+    within 15 mm, tilt < 8 deg, speed < 1 cm/s), and the right gripper no longer touches it.
+Alignment phase
+    The small bowl is off the table and within 60 mm (horizontally) and 70 mm (above its
+    resting height) of its goal in the large bowl, or touching the large bowl.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import mujoco
+import numpy as np
+
+from stair_bench.tasks import register
+from stair_bench.tasks.base import (
+    ContactProbe,
+    Evaluation,
+    Grip,
+    Insertion,
+    Task,
+    body_pose,
+    free_joint_qpos,
+    heading_from_base,
+    pose_matrix,
+    set_free_pose,
+    tilt_angle,
+    tilted_down,
+    yaw_quat,
+)
+from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
+
+LARGE = {"floor_r": 0.055, "flare": 0.020, "height": 0.050, "wall": 0.004}
+SMALL = {"floor_r": 0.035, "flare": 0.012, "height": 0.040, "wall": 0.005}
+LARGE_X, LARGE_Y = (0.30, 0.36), (-0.17, -0.12)
+SMALL_X, SMALL_Y = (0.26, 0.34), (-0.37, -0.31)
+CENTRE_TOL_M = 0.015
+TILT_TOL_RAD = np.deg2rad(8.0)
+REST_SPEED = 0.01
+GRASP_DEPTH_M = 0.006  # TCP this far below the small bowl's rim
+
+
+def _add_bowl(spec: mujoco.MjSpec, name: str, dims: dict, rgba, material) -> None:
+    body = spec.worldbody.add_body(name=name)
+    body.add_freejoint(name=f"{name}_free")
+    part = Part(spec, body, name, material, rgba)
+    wall, r = dims["wall"], dims["floor_r"]
+    part.cylinder(r + wall, wall / 2, pos=(0, 0, wall / 2))
+    part.ring(r, wall, wall, dims["height"], pieces=16, flare=dims["flare"])
+    part.finish()
+
+
+def _rim_grip(dims: dict, bowl_xy: np.ndarray) -> Grip:
+    """Pinch the rim wall on the bowl's side to the right of the arm's line of sight, so the
+    fingers close along the bowl's radius while the gripper tilts away from the base."""
+    heading = heading_from_base("right", bowl_xy)
+    phi = heading - np.pi / 2
+    r = dims["floor_r"] + dims["flare"] * (1 - GRASP_DEPTH_M / dims["height"]) + dims["wall"] / 2
+    tcp = np.eye(4)
+    tcp[:3, :3] = tilted_down(heading)
+    tcp[:3, 3] = (r * np.cos(phi), r * np.sin(phi), dims["height"] - GRASP_DEPTH_M)
+    return Grip("right", "small_bowl", tcp, width=dims["wall"] * 1.05)
+
+
+@register
+class StackBowls(Task):
+    name = "stack_bowls"
+    env_name = "StackBowls"
+    level = "easy"
+    arms = ("right",)
+    instruction = "put the small bowl into the large bowl"
+    max_episode_steps = 300
+    tolerances: ClassVar[dict[str, float]] = {
+        "centre_tolerance_mm": CENTRE_TOL_M * 1000,
+        "flat_fit_gap_mm": (LARGE["floor_r"] - SMALL["floor_r"] - SMALL["wall"]) * 1000,
+        "tilt_tolerance_deg": float(np.rad2deg(TILT_TOL_RAD)),
+    }
+    constructed_states = ("solved", "beside", "inverted")
+
+    def build(self, spec: mujoco.MjSpec) -> None:
+        _add_bowl(spec, "large_bowl", LARGE, (0.25, 0.45, 0.65, 1.0), CERAMIC)
+        _add_bowl(spec, "small_bowl", SMALL, (0.92, 0.75, 0.35, 1.0), PLASTIC)
+
+    def bind(self, model, robot) -> None:
+        super().bind(model, robot)
+        self._large, self._small = model.body("large_bowl").id, model.body("small_bowl").id
+        self._qpos = {
+            "large_bowl": free_joint_qpos(model, "large_bowl"),
+            "small_bowl": free_joint_qpos(model, "small_bowl"),
+        }
+        self._small_dof = int(model.jnt_dofadr[model.body_jntadr[self._small]])
+        self._contacts = ContactProbe(model, [self._small])
+        self._fingers = set(robot.finger_bodies["right"])
+
+    def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        for name, (xr, yr) in {"large_bowl": (LARGE_X, LARGE_Y), "small_bowl": (SMALL_X, SMALL_Y)}.items():
+            adr = self._qpos[name]
+            data.qpos[adr : adr + 3] = (rng.uniform(*xr), rng.uniform(*yr), 0.0)
+            data.qpos[adr + 3 : adr + 7] = yaw_quat(rng.uniform(-np.pi, np.pi))
+
+    # --- geometry of the goal -------------------------------------------------------------
+    def _goal_pos(self, data: mujoco.MjData) -> np.ndarray:
+        return data.xpos[self._large] + data.xmat[self._large].reshape(3, 3)[:, 2] * LARGE["wall"]
+
+    def _offset(self, data: mujoco.MjData) -> np.ndarray:
+        """Small bowl position relative to its goal, in the large bowl's frame."""
+        return data.xmat[self._large].reshape(3, 3).T @ (data.xpos[self._small] - self._goal_pos(data))
+
+    def _relative_tilt(self, data: mujoco.MjData) -> float:
+        a, b = data.xmat[self._large].reshape(3, 3)[:, 2], data.xmat[self._small].reshape(3, 3)[:, 2]
+        return float(np.arccos(np.clip(a @ b, -1, 1)))
+
+    def _placed(self, data: mujoco.MjData) -> bool:
+        d = self._offset(data)
+        return bool(
+            np.hypot(d[0], d[1]) <= CENTRE_TOL_M and abs(d[2]) < 0.003 and self._relative_tilt(data) < TILT_TOL_RAD
+        )
+
+    # --- state queries --------------------------------------------------------------------
+    def key_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
+        touching = self._contacts.touching(data)
+        return {
+            "grasped": self._fingers <= touching,
+            "contact": self._large in touching,
+            "placed": self._placed(data),
+        }
+
+    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+        touching = self._contacts.touching(data)
+        released = not (self._fingers & touching)
+        speed = float(np.linalg.norm(data.qvel[self._small_dof : self._small_dof + 3]))
+        upright = tilt_angle(data.xmat[self._large].reshape(3, 3)) < TILT_TOL_RAD
+        cond = {
+            "placed": self._placed(data),
+            "released": released,
+            "at_rest": speed < REST_SPEED,
+            "upright": bool(upright),
+        }
+        return Evaluation(all(cond.values()), cond)
+
+    def in_alignment(self, data: mujoco.MjData) -> bool:
+        touching = self._contacts.touching(data)
+        if self._large in touching:
+            return True
+        d = self._offset(data)
+        off_table = data.xpos[self._small, 2] > 0.003
+        return bool(off_table and np.hypot(d[0], d[1]) < 0.06 and -0.005 < d[2] < 0.07)
+
+    def pose_error(self, data: mujoco.MjData) -> np.ndarray:
+        return np.array([*self._offset(data), self._relative_tilt(data)])
+
+    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        return {name: data.qpos[adr : adr + 7].copy() for name, adr in self._qpos.items()}
+
+    # --- decisive motion and constructed states ---------------------------------------------
+    def insertion(self, data: mujoco.MjData) -> Insertion:
+        goal_xy = self._goal_pos(data)[:2]
+        grip = _rim_grip(SMALL, goal_xy)
+        goal = pose_matrix(self._goal_pos(data), [1, 0, 0, 0])
+        clearance = LARGE["floor_r"] - SMALL["floor_r"] - SMALL["wall"]
+        return Insertion(
+            grip=grip,
+            goal=goal,
+            approach=np.array([0.0, 0.0, -1.0]),
+            start_distance=0.05,
+            clearance=clearance,
+            offset_dir=np.array([1.0, 0.0, 0.0]),
+            done="placed",
+        )
+
+    def construct(self, data: mujoco.MjData, state: str) -> None:
+        large = body_pose(data, self._large)
+        goal = self._goal_pos(data)
+        small = self._qpos["small_bowl"]
+        if state == "solved":
+            set_free_pose(data, small, pose_matrix(goal, [1, 0, 0, 0]))
+        elif state == "beside":  # on the table, touching the large bowl from outside
+            away = np.array([-1.0, -1.0, 0.0]) / np.sqrt(2)
+            gap = LARGE["floor_r"] + LARGE["flare"] + LARGE["wall"] + SMALL["floor_r"] + SMALL["flare"] + 0.004
+            set_free_pose(data, small, pose_matrix(large[:3, 3] + gap * away, [1, 0, 0, 0]))
+        elif state == "inverted":  # upside down on the large bowl's floor, centred
+            pos = goal + np.array([0, 0, SMALL["height"] + 0.001])
+            set_free_pose(data, small, pose_matrix(pos, [0, 1, 0, 0]))
+        else:
+            raise ValueError(f"unknown state {state!r}; {self.name} builds {self.constructed_states}")
