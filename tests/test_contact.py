@@ -29,7 +29,8 @@ def test_aligned_object_goes_in(task):
 @pytest.mark.parametrize("task", PAPER_TASKS)
 def test_offset_object_is_blocked(task):
     env = state_env(task)
-    ins = env.task.insertion(env.reset(seed=0) and env.data)
+    env.reset(seed=0)
+    ins = env.task.insertion(env.data)
     result = push(env, seed=0, lateral=2 * ins.clearance)
     assert result["finite"]
     assert not result["done"], "offset by twice the clearance, the object must not go in"

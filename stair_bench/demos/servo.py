@@ -14,15 +14,13 @@ from scipy.spatial.transform import Rotation
 
 from stair_bench.demos.ik import DualArmIK
 from stair_bench.robot import ARM_SIDES, GRIPPER_INDEX, arm_joints, with_arm_joints
-from stair_bench.tasks.base import Grip, free_joint_qpos, set_free_pose
+from stair_bench.tasks.base import Grip, body_pose, matrix_quat
 
 SIDE_INDEX = {side: i for i, side in enumerate(ARM_SIDES)}
 
 
 def _slerp_rot(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
-    qa, qb, q = np.zeros(4), np.zeros(4), np.zeros(4)
-    mujoco.mju_mat2Quat(qa, a.ravel())
-    mujoco.mju_mat2Quat(qb, b.ravel())
+    qa, qb = matrix_quat(a), matrix_quat(b)
     if qa @ qb < 0:
         qb = -qb
     q = (1 - s) * qa + s * qb  # nlerp: fine for the small steps of one control period
@@ -67,9 +65,7 @@ class TcpServo:
         env = self.env.unwrapped
         if side in self.tracked:
             body, tcp_in_object = self.tracked[side]
-            obj = np.eye(4)
-            obj[:3, :3], obj[:3, 3] = env.data.xmat[body].reshape(3, 3), env.data.xpos[body]
-            virtual = obj @ tcp_in_object
+            virtual = body_pose(env.data, body) @ tcp_in_object
             pos, rot = virtual[:3, 3], virtual[:3, :3]
         else:
             pos, rot = env.robot.tcp_pose(env.data, side)
@@ -162,7 +158,7 @@ class TcpServo:
         data.qpos[robot.gripper_qpos_adr[i]] = half
         data.qpos[env.model.jnt_qposadr[env.model.joint(f"{grip.side}/joint8").id]] = -half
         data.ctrl[robot.actuator_ids] = self.action
-        set_free_pose(data, free_joint_qpos(env.model, env.model.body(grip.body).name), object_pose)
+        env.task.place(data, grip.body, object_pose)
         data.qvel[:] = 0
         mujoco.mj_forward(env.model, data)
         self.ik.set_joints(arm_joints(self.action))

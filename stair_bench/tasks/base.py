@@ -38,15 +38,15 @@ class Insertion:
     """The task's decisive motion, in the target's terms.
 
     The contact-fidelity tests drive the real arm through it (aligned, and offset by twice the
-    clearance), and the scripted plans build their alignment segment on it.
+    capture range), and the scripted plans build their alignment segment on it.
     """
 
     grip: Grip
     goal: np.ndarray  # (4, 4) world pose of the held object once placed / fully inserted
     approach: np.ndarray  # (3,) world unit vector of the final motion (e.g. straight down)
     start_distance: float  # [m] before the goal along `approach`, where the final motion starts
-    clearance: float  # [m] the tightest lateral clearance at the target
-    offset_dir: np.ndarray  # (3,) world unit vector in which that clearance is tightest
+    clearance: float  # [m] capture range: the largest lateral offset that still goes in (clearance + lead-in)
+    offset_dir: np.ndarray  # (3,) world unit vector in which the capture range is smallest
     done: str  # the key condition that turns true once the object is in / placed
     overshoot: float = 0.005  # [m] the push commands this far past the goal
     support: Grip | None = None  # an object the other arm holds still meanwhile
@@ -84,6 +84,9 @@ class Task(abc.ABC):
     #: Seconds of physics run at reset, arms holding home, so objects placed by
     #: `initialize_episode` come to rest (a flower leaning in its holder) before step 0.
     settle_time: ClassVar[float] = 0.0
+    #: The task's free-moving objects (bodies with a free joint): `bind` resolves them, and
+    #: `object_poses` reports them in this order.
+    objects: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self) -> None:
         self.model: mujoco.MjModel | None = None
@@ -106,6 +109,9 @@ class Task(abc.ABC):
         """Resolve names to ids once, after compiling. Subclasses extend it, calling super()."""
         self.model = model
         self.robot = robot
+        self.body_id = {n: model.body(n).id for n in self.objects}
+        self.qpos_adr = {n: free_joint_qpos(model, n) for n in self.objects}
+        self._dof_adr = {n: int(model.jnt_dofadr[model.body_jntadr[b]]) for n, b in self.body_id.items()}
 
     @abc.abstractmethod
     def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
@@ -128,9 +134,22 @@ class Task(abc.ABC):
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         """Target-relative error (dx, dy, dz [m], angle [rad]) of the acting TCP or held object."""
 
-    @abc.abstractmethod
     def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """World pose of each task object: (7,) position [m] + quaternion (w, x, y, z)."""
+        return {n: data.qpos[a : a + 7].copy() for n, a in self.qpos_adr.items()}
+
+    def place(self, data: mujoco.MjData, name: str, pose: np.ndarray) -> None:
+        """Set a task object's (4, 4) world pose (reset and state construction only)."""
+        set_free_pose(data, self.qpos_adr[name], pose)
+
+    def velocity(self, data: mujoco.MjData, name: str) -> np.ndarray:
+        """Linear velocity (3,) [m/s] of a task object."""
+        dof = self._dof_adr[name]
+        return data.qvel[dof : dof + 3]
+
+    def speed(self, data: mujoco.MjData, name: str) -> float:
+        """Linear speed [m/s] of a task object."""
+        return float(np.linalg.norm(self.velocity(data, name)))
 
     def insertion(self, data: mujoco.MjData) -> Insertion:
         """The decisive motion from this state's object poses (see `Insertion`). Every paper
@@ -226,10 +245,11 @@ def tilted_down(heading: float, yaw: float = 0.0, pitch: float = np.deg2rad(-30.
     down = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
     c, s = np.cos(pitch), np.sin(pitch)
     ry = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    return _rz(heading) @ ry @ down @ _rz(yaw)
+    return yaw_matrix(heading) @ ry @ down @ yaw_matrix(yaw)
 
 
-def _rz(a: float) -> np.ndarray:
+def yaw_matrix(a: float) -> np.ndarray:
+    """3x3 rotation by `a` [rad] about z."""
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 

@@ -39,9 +39,7 @@ from stair_bench.tasks.base import (
     Insertion,
     Task,
     body_pose,
-    free_joint_qpos,
     pose_matrix,
-    set_free_pose,
     tilted_down,
     yaw_quat,
 )
@@ -84,6 +82,7 @@ class CoinIntoSafe(Task):
         "lid_thickness_mm": LID * 1000,
     }
     constructed_states = ("solved", "on_lid", "beside")
+    objects = ("coin", "safe", "coin_stand")
 
     def build(self, spec: mujoco.MjSpec) -> None:
         coin = spec.worldbody.add_body(name="coin")
@@ -123,20 +122,18 @@ class CoinIntoSafe(Task):
     def bind(self, model, robot) -> None:
         super().bind(model, robot)
         self._coin, self._safe, self._stand = (model.body(n).id for n in ("coin", "safe", "coin_stand"))
-        self._qpos = {n: free_joint_qpos(model, n) for n in ("coin", "safe", "coin_stand")}
-        self._coin_dof = int(model.jnt_dofadr[model.body_jntadr[self._coin]])
         self._contacts = ContactProbe(model, [self._coin])
         self._fingers = set(robot.finger_bodies["right"])
 
     def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
         safe = pose_matrix([rng.uniform(*SAFE_X), rng.uniform(*SAFE_Y), 0.0], yaw_quat(rng.uniform(*YAW_RANGE)))
         stand = pose_matrix([rng.uniform(*STAND_X), rng.uniform(*STAND_Y), 0.0], yaw_quat(rng.uniform(*YAW_RANGE)))
-        set_free_pose(data, self._qpos["safe"], safe)
-        set_free_pose(data, self._qpos["coin_stand"], stand)
+        self.place(data, "safe", safe)
+        self.place(data, "coin_stand", stand)
         coin = np.eye(4)
         coin[:3, :3] = _coin_rotation(stand[:3, 0])
         coin[:3, 3] = stand[:3, 3] + np.array([0, 0, STAND_SLOT_BOTTOM + COIN_R + 0.0003])
-        set_free_pose(data, self._qpos["coin"], coin)
+        self.place(data, "coin", coin)
 
     # --- geometry of the goal -------------------------------------------------------------
     def _slot_frame(self, data: mujoco.MjData) -> np.ndarray:
@@ -174,7 +171,7 @@ class CoinIntoSafe(Task):
         }
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
-        speed = float(np.linalg.norm(data.qvel[self._coin_dof : self._coin_dof + 3]))
+        speed = self.speed(data, "coin")
         cond = {
             "inside": self._inside(data),
             "released": not (self._fingers & self._contacts.touching(data)),
@@ -191,9 +188,6 @@ class CoinIntoSafe(Task):
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         x, y, z = self._coin_in_slot_frame(data)
         return np.array([x, y, z - COIN_R, self._plane_angle(data)])
-
-    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        return {name: data.qpos[adr : adr + 7].copy() for name, adr in self._qpos.items()}
 
     # --- decisive motion and constructed states ---------------------------------------------
     def insertion(self, data: mujoco.MjData) -> Insertion:
@@ -218,7 +212,6 @@ class CoinIntoSafe(Task):
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         slot = self._slot_frame(data)
-        coin = self._qpos["coin"]
         flat = slot.copy()
         if state == "solved":  # lying on the safe's floor
             flat[:3, 3] = slot[:3, 3] - slot[:3, 2] * (SAFE_H - WALL - COIN_HALF - 0.0003)
@@ -229,4 +222,4 @@ class CoinIntoSafe(Task):
             flat[2, 3] = COIN_HALF + 0.0003
         else:
             raise ValueError(f"unknown state {state!r}; {self.name} builds {self.constructed_states}")
-        set_free_pose(data, coin, flat)
+        self.place(data, "coin", flat)

@@ -38,10 +38,8 @@ from stair_bench.tasks.base import (
     Insertion,
     Task,
     body_pose,
-    free_joint_qpos,
     heading_from_base,
     pose_matrix,
-    set_free_pose,
     tilted_down,
     yaw_quat,
 )
@@ -77,6 +75,7 @@ class InsertFlowers(Task):
         "tilt_tolerance_deg": float(np.rad2deg(TILT_TOL)),
     }
     constructed_states = ("solved", "lying_beside", "in_holder")
+    objects = ("flower", "vase", "holder")
 
     def build(self, spec: mujoco.MjSpec) -> None:
         flower = spec.worldbody.add_body(name="flower")
@@ -106,18 +105,16 @@ class InsertFlowers(Task):
     def bind(self, model, robot) -> None:
         super().bind(model, robot)
         self._flower, self._vase, self._holder = (model.body(n).id for n in ("flower", "vase", "holder"))
-        self._qpos = {n: free_joint_qpos(model, n) for n in ("flower", "vase", "holder")}
-        self._flower_dof = int(model.jnt_dofadr[model.body_jntadr[self._flower]])
         self._contacts = ContactProbe(model, [self._flower])
         self._fingers = set(robot.finger_bodies["right"])
 
     def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
         holder = np.array([rng.uniform(*HOLDER_X), rng.uniform(*HOLDER_Y), 0.0])
         vase = np.array([rng.uniform(*VASE_X), rng.uniform(*VASE_Y), 0.0])
-        set_free_pose(data, self._qpos["holder"], pose_matrix(holder, yaw_quat(rng.uniform(-np.pi, np.pi))))
-        set_free_pose(data, self._qpos["vase"], pose_matrix(vase, yaw_quat(rng.uniform(-np.pi, np.pi))))
+        self.place(data, "holder", pose_matrix(holder, yaw_quat(rng.uniform(-np.pi, np.pi))))
+        self.place(data, "vase", pose_matrix(vase, yaw_quat(rng.uniform(-np.pi, np.pi))))
         flower = holder + np.array([0, 0, HOLDER_FOOT + 0.0005])
-        set_free_pose(data, self._qpos["flower"], pose_matrix(flower, yaw_quat(rng.uniform(-np.pi, np.pi))))
+        self.place(data, "flower", pose_matrix(flower, yaw_quat(rng.uniform(-np.pi, np.pi))))
 
     # --- geometry of the goal -------------------------------------------------------------
     def _neck_top(self, data: mujoco.MjData) -> np.ndarray:
@@ -156,7 +153,7 @@ class InsertFlowers(Task):
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
         released = not (self._fingers & self._contacts.touching(data))
-        speed = float(np.linalg.norm(data.qvel[self._flower_dof : self._flower_dof + 3]))
+        speed = self.speed(data, "flower")
         cond = {
             "inserted": self._inserted(data),
             "upright": bool(self._tilt(data) < TILT_TOL),
@@ -173,9 +170,6 @@ class InsertFlowers(Task):
 
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         return np.array([*self._bottom_error(data), self._tilt(data)])
-
-    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        return {name: data.qpos[adr : adr + 7].copy() for name, adr in self._qpos.items()}
 
     # --- decisive motion and constructed states ---------------------------------------------
     def insertion(self, data: mujoco.MjData) -> Insertion:
@@ -195,17 +189,16 @@ class InsertFlowers(Task):
         )
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
-        flower = self._qpos["flower"]
         if state == "solved":  # standing in the vase, bottom on its floor
             vase = body_pose(data, self._vase)
-            set_free_pose(data, flower, pose_matrix(vase[:3, 3] + vase[:3, 2] * (VASE_FLOOR + 0.0005), [1, 0, 0, 0]))
+            self.place(data, "flower", pose_matrix(vase[:3, 3] + vase[:3, 2] * (VASE_FLOOR + 0.0005), [1, 0, 0, 0]))
         elif state == "lying_beside":  # on the table, stem along x, passing the vase
             pose = np.eye(4)
             pose[:3, :3] = [[0, 0, 1.0], [1.0, 0, 0], [0, 1.0, 0]]  # stem axis (body z) along world x
             pose[:3, 3] = data.xpos[self._vase] + [-0.06, -(VASE_R + HEAD_R + 0.003), HEAD_R + 0.001]
-            set_free_pose(data, flower, pose)
+            self.place(data, "flower", pose)
         elif state == "in_holder":
             holder = data.xpos[self._holder]
-            set_free_pose(data, flower, pose_matrix(holder + np.array([0, 0, HOLDER_FOOT + 0.0005]), [1, 0, 0, 0]))
+            self.place(data, "flower", pose_matrix(holder + np.array([0, 0, HOLDER_FOOT + 0.0005]), [1, 0, 0, 0]))
         else:
             raise ValueError(f"unknown state {state!r}; {self.name} builds {self.constructed_states}")

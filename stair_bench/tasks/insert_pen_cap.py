@@ -38,10 +38,8 @@ from stair_bench.tasks.base import (
     Insertion,
     Task,
     body_pose,
-    free_joint_qpos,
     heading_from_base,
     pose_matrix,
-    set_free_pose,
     tilted_down,
     yaw_quat,
 )
@@ -77,6 +75,7 @@ class InsertPenCap(Task):
         "coaxial_tolerance_deg": float(np.rad2deg(COAXIAL_TOL)),
     }
     constructed_states = ("solved", "cap_beside", "cap_lying")
+    objects = ("pen", "cap", "pen_cup")
 
     def build(self, spec: mujoco.MjSpec) -> None:
         pen = spec.worldbody.add_body(name="pen")
@@ -103,8 +102,6 @@ class InsertPenCap(Task):
     def bind(self, model, robot) -> None:
         super().bind(model, robot)
         self._pen, self._cap, self._cup = (model.body(n).id for n in ("pen", "cap", "pen_cup"))
-        self._qpos = {n: free_joint_qpos(model, n) for n in ("pen", "cap", "pen_cup")}
-        self._dof = {n: int(model.jnt_dofadr[model.body_jntadr[model.body(n).id]]) for n in ("pen", "cap")}
         self._cap_contacts = ContactProbe(model, [self._cap])
         self._pen_contacts = ContactProbe(model, [self._pen])
         self._left = set(robot.finger_bodies["left"])
@@ -113,10 +110,10 @@ class InsertPenCap(Task):
     def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
         cup = np.array([rng.uniform(*CUP_X), rng.uniform(*CUP_Y), 0.0])
         cap = np.array([rng.uniform(*CAP_X), rng.uniform(*CAP_Y), 0.0])
-        set_free_pose(data, self._qpos["pen_cup"], pose_matrix(cup, yaw_quat(rng.uniform(-np.pi, np.pi))))
-        set_free_pose(data, self._qpos["cap"], pose_matrix(cap, yaw_quat(rng.uniform(-np.pi, np.pi))))
+        self.place(data, "pen_cup", pose_matrix(cup, yaw_quat(rng.uniform(-np.pi, np.pi))))
+        self.place(data, "cap", pose_matrix(cap, yaw_quat(rng.uniform(-np.pi, np.pi))))
         pen = cup + np.array([0, 0, CUP_FOOT + 0.0005])
-        set_free_pose(data, self._qpos["pen"], pose_matrix(pen, yaw_quat(rng.uniform(-np.pi, np.pi))))
+        self.place(data, "pen", pose_matrix(pen, yaw_quat(rng.uniform(-np.pi, np.pi))))
 
     # --- geometry of the goal -------------------------------------------------------------
     def _mouth_error(self, data: mujoco.MjData) -> np.ndarray:
@@ -151,9 +148,7 @@ class InsertPenCap(Task):
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
         overlap = self._overlap(data)
-        relative = (
-            data.qvel[self._dof["cap"] : self._dof["cap"] + 3] - data.qvel[self._dof["pen"] : self._dof["pen"] + 3]
-        )
+        relative = self.velocity(data, "cap") - self.velocity(data, "pen")
         cond = {
             "overlap": overlap >= OVERLAP,
             "coaxial": bool(self._axis_angle(data) < COAXIAL_TOL),
@@ -170,9 +165,6 @@ class InsertPenCap(Task):
 
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         return np.array([*self._mouth_error(data), self._axis_angle(data)])
-
-    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        return {name: data.qpos[adr : adr + 7].copy() for name, adr in self._qpos.items()}
 
     # --- decisive motion and constructed states ---------------------------------------------
     def pen_grip(self) -> Grip:
@@ -206,18 +198,17 @@ class InsertPenCap(Task):
     def construct(self, data: mujoco.MjData, state: str) -> None:
         cup = body_pose(data, self._cup)
         pen_pose = pose_matrix(cup[:3, 3] + np.array([0, 0, CUP_FOOT + 0.0005]), [1, 0, 0, 0])
-        set_free_pose(data, self._qpos["pen"], pen_pose)
-        cap = self._qpos["cap"]
+        self.place(data, "pen", pen_pose)
         if state == "solved":  # the capped pen standing in its cup
             seat = pen_pose.copy()
             seat[:3, 3] += np.array([0, 0, PEN_LEN - CAP_DEPTH + 0.0005])
-            set_free_pose(data, cap, seat)
+            self.place(data, "cap", seat)
         elif state == "cap_beside":  # standing on the table against the cup
-            set_free_pose(data, cap, pose_matrix(cup[:3, 3] + np.array([0, -0.03 - 0.0075, 0]), [1, 0, 0, 0]))
+            self.place(data, "cap", pose_matrix(cup[:3, 3] + np.array([0, -0.03 - 0.0075, 0]), [1, 0, 0, 0]))
         elif state == "cap_lying":  # lying on the table next to the cup, mouth towards the pen
             pose = np.eye(4)
             pose[:3, :3] = [[0, 0, 1.0], [1.0, 0, 0], [0, 1.0, 0]]
             pose[:3, 3] = cup[:3, 3] + np.array([-0.075, -0.04, CAP_BORE + CAP_WALL + 0.0005])
-            set_free_pose(data, cap, pose)
+            self.place(data, "cap", pose)
         else:
             raise ValueError(f"unknown state {state!r}; {self.name} builds {self.constructed_states}")

@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 
 from stair_bench.tasks import register
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task, free_joint_qpos, yaw_quat
+from stair_bench.tasks.base import ContactProbe, Evaluation, Task, yaw_quat
 
 HALF_SIZE_M = 0.02
 MASS_KG = 0.05
@@ -42,6 +42,7 @@ class LiftBlock(Task):
     instruction = "pick up the block"
     max_episode_steps = 150
     tolerances: ClassVar[dict[str, float]] = {"gripper_margin_mm": 15.0, "lift_height_mm": LIFT_HEIGHT_M * 1000}
+    objects = ("block",)
 
     def build(self, spec: mujoco.MjSpec) -> None:
         body = spec.worldbody.add_body(name="block", pos=[0.3, -0.25, HALF_SIZE_M])
@@ -57,7 +58,7 @@ class LiftBlock(Task):
 
     def bind(self, model, robot) -> None:
         super().bind(model, robot)
-        self._qpos = free_joint_qpos(model, "block")
+        self._qpos = self.qpos_adr["block"]
         self._body = model.body("block").id
         self._contacts = ContactProbe(model, [self._body])
         self._fingers = set(robot.finger_bodies["right"])
@@ -94,6 +95,3 @@ class LiftBlock(Task):
         rel = tcp - data.xpos[self._body]
         on_table = data.xpos[self._body, 2] < HALF_SIZE_M + 0.01
         return bool(on_table and np.hypot(rel[0], rel[1]) < 0.03 and rel[2] < 0.06)
-
-    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        return {"block": data.qpos[self._qpos : self._qpos + 7].copy()}

@@ -21,6 +21,8 @@ import mujoco
 import numpy as np
 import trimesh
 
+from stair_bench.tasks.base import pose_matrix
+
 #: Stiff contact: time constant 4 ms (>= 2 timesteps at the 2 ms step; MuJoCo needs that to
 #: stay stable), impedance 0.99 -> 0.999 over 0.5 mm of penetration.
 STIFF_SOLREF = (0.004, 1.0)
@@ -49,19 +51,6 @@ PLANT = Material(density=600.0, friction=(1.0, 0.005, 0.0001))  # a flower stem
 WOOD = Material(density=700.0, friction=(0.8, 0.005, 0.0001))
 
 RGBA = tuple[float, float, float, float]
-
-
-def _quat_matrix(quat) -> np.ndarray:
-    m = np.zeros(9)
-    mujoco.mju_quat2Mat(m, np.asarray(quat, float))
-    return m.reshape(3, 3)
-
-
-def _transform(pos, quat) -> np.ndarray:
-    t = np.eye(4)
-    t[:3, :3] = _quat_matrix(quat)
-    t[:3, 3] = pos
-    return t
 
 
 def axis_quat(axis: str) -> tuple[float, float, float, float]:
@@ -111,20 +100,20 @@ class Part:
     def box(self, half, pos=(0, 0, 0), quat=(1, 0, 0, 0), rgba: RGBA | None = None, collide=True, visual=True, **extra):
         geom = self._geom(mujoco.mjtGeom.mjGEOM_BOX, half, pos, quat, collide, **extra)
         if visual:
-            self.visual(trimesh.creation.box(2 * np.asarray(half, float), _transform(pos, quat)), rgba)
+            self.visual(trimesh.creation.box(2 * np.asarray(half, float), pose_matrix(pos, quat)), rgba)
         return geom
 
     def cylinder(self, radius, half_height, pos=(0, 0, 0), quat=(1, 0, 0, 0), rgba=None, collide=True, **extra):
         """A cylinder about the primitive's z axis (`quat` turns it; see `axis_quat`)."""
         geom = self._geom(mujoco.mjtGeom.mjGEOM_CYLINDER, (radius, half_height, 0), pos, quat, collide, **extra)
-        mesh = trimesh.creation.cylinder(radius, 2 * half_height, sections=24, transform=_transform(pos, quat))
+        mesh = trimesh.creation.cylinder(radius, 2 * half_height, sections=24, transform=pose_matrix(pos, quat))
         self.visual(mesh, rgba)
         return geom
 
     def capsule(self, radius, half_length, pos=(0, 0, 0), quat=(1, 0, 0, 0), rgba=None, collide=True, **extra):
         geom = self._geom(mujoco.mjtGeom.mjGEOM_CAPSULE, (radius, half_length, 0), pos, quat, collide, **extra)
         mesh = trimesh.creation.capsule(2 * half_length, radius, count=[12, 12])
-        mesh.apply_transform(_transform(pos, quat))
+        mesh.apply_transform(pose_matrix(pos, quat))
         self.visual(mesh, rgba)
         return geom
 

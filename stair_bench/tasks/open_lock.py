@@ -46,10 +46,8 @@ from stair_bench.tasks.base import (
     Insertion,
     Task,
     body_pose,
-    free_joint_qpos,
     heading_from_base,
     pose_matrix,
-    set_free_pose,
     tilted_down,
     yaw_quat,
 )
@@ -106,6 +104,7 @@ class OpenLock(Task):
         "turn_deg": 90.0,
     }
     constructed_states = ("solved", "key_in_not_turned", "key_on_lock")
+    objects = ("lock", "key", "key_stand")
 
     def build(self, spec: mujoco.MjSpec) -> None:
         self._build_lock(spec)
@@ -227,7 +226,6 @@ class OpenLock(Task):
     def bind(self, model, robot) -> None:
         super().bind(model, robot)
         self._lock, self._key, self._stand = (model.body(n).id for n in ("lock", "key", "key_stand"))
-        self._qpos = {n: free_joint_qpos(model, n) for n in ("lock", "key", "key_stand")}
         self._joint = {
             n: int(model.jnt_qposadr[model.joint(n).id]) for n in ("lock_cylinder", "lock_pin", "lock_shackle")
         }
@@ -245,11 +243,11 @@ class OpenLock(Task):
         stand = pose_matrix(
             [rng.uniform(*STAND_X), rng.uniform(*STAND_Y), 0.0], yaw_quat(rng.uniform(-np.pi / 9, np.pi / 9))
         )
-        set_free_pose(data, self._qpos["lock"], lock)
-        set_free_pose(data, self._qpos["key_stand"], stand)
+        self.place(data, "lock", lock)
+        self.place(data, "key_stand", stand)
         key = stand.copy()
         key[:3, 3] += [0, 0, STAND_FLOOR + BLADE_LEN + 0.0003]
-        set_free_pose(data, self._qpos["key"], key)
+        self.place(data, "key", key)
         for j in self._joint.values():
             data.qpos[j] = 0.0
 
@@ -306,9 +304,6 @@ class OpenLock(Task):
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         return np.array([*self._tip_error(data), self._key_angle(data)])
 
-    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        return {name: data.qpos[adr : adr + 7].copy() for name, adr in self._qpos.items()}
-
     # --- decisive motion and constructed states ---------------------------------------------
     def lock_grip(self, data: mujoco.MjData) -> Grip:
         """The left arm holds the lock's body across its width (y), on the shackle's side."""
@@ -347,24 +342,23 @@ class OpenLock(Task):
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         hole = self._keyhole(data)
-        key = self._qpos["key"]
         inserted = hole.copy()
         inserted[:3, 3] += hole[:3, 2] * 0.0002
         depth = BLADE_LEN - (BODY_TOP - PIN_TOP) - 0.0002
         if state == "solved":  # key home and turned, shackle sprung open
             turn = np.pi / 2
             inserted[:3, :3] = hole[:3, :3] @ np.array([[0, -1.0, 0], [1.0, 0, 0], [0, 0, 1]])
-            set_free_pose(data, key, inserted)
+            self.place(data, "key", inserted)
             data.qpos[self._joint["lock_cylinder"]] = turn
             data.qpos[self._joint["lock_pin"]] = depth
             data.qpos[self._joint["lock_shackle"]] = 0.012
         elif state == "key_in_not_turned":
-            set_free_pose(data, key, inserted)
+            self.place(data, "key", inserted)
             data.qpos[self._joint["lock_pin"]] = depth
         elif state == "key_on_lock":  # lying on the lock's top
             pose = hole.copy()
             pose[:3, :3] = hole[:3, :3] @ np.array([[0, 1.0, 0], [0, 0, 1.0], [1.0, 0, 0]])  # thin axis up
             pose[:3, 3] += hole[:3, 2] * (BOW[0] + 0.0003) - hole[:3, 1] * 0.01
-            set_free_pose(data, key, pose)
+            self.place(data, "key", pose)
         else:
             raise ValueError(f"unknown state {state!r}; {self.name} builds {self.constructed_states}")

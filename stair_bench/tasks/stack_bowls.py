@@ -36,10 +36,8 @@ from stair_bench.tasks.base import (
     Insertion,
     Task,
     body_pose,
-    free_joint_qpos,
     heading_from_base,
     pose_matrix,
-    set_free_pose,
     tilt_angle,
     tilted_down,
     yaw_quat,
@@ -92,6 +90,7 @@ class StackBowls(Task):
         "tilt_tolerance_deg": float(np.rad2deg(TILT_TOL_RAD)),
     }
     constructed_states = ("solved", "beside", "inverted")
+    objects = ("large_bowl", "small_bowl")
 
     def build(self, spec: mujoco.MjSpec) -> None:
         _add_bowl(spec, "large_bowl", LARGE, (0.25, 0.45, 0.65, 1.0), CERAMIC)
@@ -100,19 +99,13 @@ class StackBowls(Task):
     def bind(self, model, robot) -> None:
         super().bind(model, robot)
         self._large, self._small = model.body("large_bowl").id, model.body("small_bowl").id
-        self._qpos = {
-            "large_bowl": free_joint_qpos(model, "large_bowl"),
-            "small_bowl": free_joint_qpos(model, "small_bowl"),
-        }
-        self._small_dof = int(model.jnt_dofadr[model.body_jntadr[self._small]])
         self._contacts = ContactProbe(model, [self._small])
         self._fingers = set(robot.finger_bodies["right"])
 
     def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
         for name, (xr, yr) in {"large_bowl": (LARGE_X, LARGE_Y), "small_bowl": (SMALL_X, SMALL_Y)}.items():
-            adr = self._qpos[name]
-            data.qpos[adr : adr + 3] = (rng.uniform(*xr), rng.uniform(*yr), 0.0)
-            data.qpos[adr + 3 : adr + 7] = yaw_quat(rng.uniform(-np.pi, np.pi))
+            pos = (rng.uniform(*xr), rng.uniform(*yr), 0.0)
+            self.place(data, name, pose_matrix(pos, yaw_quat(rng.uniform(-np.pi, np.pi))))
 
     # --- geometry of the goal -------------------------------------------------------------
     def _goal_pos(self, data: mujoco.MjData) -> np.ndarray:
@@ -144,7 +137,7 @@ class StackBowls(Task):
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
         touching = self._contacts.touching(data)
         released = not (self._fingers & touching)
-        speed = float(np.linalg.norm(data.qvel[self._small_dof : self._small_dof + 3]))
+        speed = self.speed(data, "small_bowl")
         upright = tilt_angle(data.xmat[self._large].reshape(3, 3)) < TILT_TOL_RAD
         cond = {
             "placed": self._placed(data),
@@ -165,9 +158,6 @@ class StackBowls(Task):
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         return np.array([*self._offset(data), self._relative_tilt(data)])
 
-    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        return {name: data.qpos[adr : adr + 7].copy() for name, adr in self._qpos.items()}
-
     # --- decisive motion and constructed states ---------------------------------------------
     def insertion(self, data: mujoco.MjData) -> Insertion:
         goal_xy = self._goal_pos(data)[:2]
@@ -187,15 +177,14 @@ class StackBowls(Task):
     def construct(self, data: mujoco.MjData, state: str) -> None:
         large = body_pose(data, self._large)
         goal = self._goal_pos(data)
-        small = self._qpos["small_bowl"]
         if state == "solved":
-            set_free_pose(data, small, pose_matrix(goal, [1, 0, 0, 0]))
+            self.place(data, "small_bowl", pose_matrix(goal, [1, 0, 0, 0]))
         elif state == "beside":  # on the table, touching the large bowl from outside
             away = np.array([-1.0, -1.0, 0.0]) / np.sqrt(2)
             gap = LARGE["floor_r"] + LARGE["flare"] + LARGE["wall"] + SMALL["floor_r"] + SMALL["flare"] + 0.004
-            set_free_pose(data, small, pose_matrix(large[:3, 3] + gap * away, [1, 0, 0, 0]))
+            self.place(data, "small_bowl", pose_matrix(large[:3, 3] + gap * away, [1, 0, 0, 0]))
         elif state == "inverted":  # upside down on the large bowl's floor, centred
             pos = goal + np.array([0, 0, SMALL["height"] + 0.001])
-            set_free_pose(data, small, pose_matrix(pos, [0, 1, 0, 0]))
+            self.place(data, "small_bowl", pose_matrix(pos, [0, 1, 0, 0]))
         else:
             raise ValueError(f"unknown state {state!r}; {self.name} builds {self.constructed_states}")

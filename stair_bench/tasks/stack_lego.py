@@ -39,10 +39,10 @@ from stair_bench.tasks.base import (
     Insertion,
     Task,
     body_pose,
-    free_joint_qpos,
     heading_from_base,
-    set_free_pose,
+    pose_matrix,
     tilted_down,
+    yaw_matrix,
     yaw_quat,
 )
 from stair_bench.tasks.objects import HOLLOW_PLASTIC, PLASTIC, Part
@@ -100,6 +100,7 @@ class StackLego(Task):
         "flush_tolerance_mm": FLUSH_TOL * 1000,
     }
     constructed_states = ("solved", "on_studs", "beside")
+    objects = ("lego_base", "lego_brick")
 
     def build(self, spec: mujoco.MjSpec) -> None:
         red, grey, blue = (0.85, 0.12, 0.1, 1.0), (0.7, 0.7, 0.72, 1.0), (0.1, 0.35, 0.8, 1.0)
@@ -127,19 +128,13 @@ class StackLego(Task):
     def bind(self, model, robot) -> None:
         super().bind(model, robot)
         self._base, self._brick = model.body("lego_base").id, model.body("lego_brick").id
-        self._qpos = {
-            "lego_base": free_joint_qpos(model, "lego_base"),
-            "lego_brick": free_joint_qpos(model, "lego_brick"),
-        }
-        self._brick_dof = int(model.jnt_dofadr[model.body_jntadr[self._brick]])
         self._contacts = ContactProbe(model, [self._brick])
         self._fingers = set(robot.finger_bodies["right"])
 
     def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:
         for name, (xr, yr) in {"lego_base": (BASE_X, BASE_Y), "lego_brick": (LOOSE_X, LOOSE_Y)}.items():
-            adr = self._qpos[name]
-            data.qpos[adr : adr + 3] = (rng.uniform(*xr), rng.uniform(*yr), 0.0)
-            data.qpos[adr + 3 : adr + 7] = yaw_quat(rng.uniform(*YAW_RANGE))
+            pos = (rng.uniform(*xr), rng.uniform(*yr), 0.0)
+            self.place(data, name, pose_matrix(pos, yaw_quat(rng.uniform(*YAW_RANGE))))
 
     # --- geometry of the goal -------------------------------------------------------------
     def _seat(self, data: mujoco.MjData) -> np.ndarray:
@@ -167,7 +162,7 @@ class StackLego(Task):
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
         released = not (self._fingers & self._contacts.touching(data))
-        speed = float(np.linalg.norm(data.qvel[self._brick_dof : self._brick_dof + 3]))
+        speed = self.speed(data, "lego_brick")
         cond = {"seated": self._flush(data), "released": released, "at_rest": speed < REST_SPEED}
         return Evaluation(all(cond.values()), cond)
 
@@ -180,9 +175,6 @@ class StackLego(Task):
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         dx, dy, dz, yaw, tilt = self._error(data)
         return np.array([dx, dy, dz, max(yaw, tilt)])
-
-    def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
-        return {name: data.qpos[adr : adr + 7].copy() for name, adr in self._qpos.items()}
 
     # --- decisive motion and constructed states ---------------------------------------------
     def insertion(self, data: mujoco.MjData) -> Insertion:
@@ -208,22 +200,16 @@ class StackLego(Task):
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         seat = self._seat(data)
-        adr = self._qpos["lego_brick"]
         if state == "solved":
-            set_free_pose(data, adr, seat)
+            self.place(data, "lego_brick", seat)
         elif state == "on_studs":  # rotated 20 deg: rests on the stud tops, not seated
             pose = seat.copy()
-            pose[:3, :3] = seat[:3, :3] @ _rz(np.deg2rad(20))
+            pose[:3, :3] = seat[:3, :3] @ yaw_matrix(np.deg2rad(20))
             pose[:3, 3] += seat[:3, 2] * (STUD_H + 0.0005)
-            set_free_pose(data, adr, pose)
+            self.place(data, "lego_brick", pose)
         elif state == "beside":  # on the plate next to the base brick, touching it
             pose = body_pose(data, self._base)
             pose[:3, 3] += pose[:3, :3] @ np.array([0, 2 * HALF + 0.001, 2 * PLATE[2]])
-            set_free_pose(data, adr, pose)
+            self.place(data, "lego_brick", pose)
         else:
             raise ValueError(f"unknown state {state!r}; {self.name} builds {self.constructed_states}")
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
