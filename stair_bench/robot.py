@@ -158,6 +158,12 @@ def _set_gripper_servo(spec: mujoco.MjSpec, platform: Platform) -> None:
     act.biasprm[:3] = [0.0, -kp, -kv]
     act.forcerange = [-platform.gripper_force_limit, platform.gripper_force_limit]
     act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    # Menagerie couples the fingers (joint8 = -joint7) with a default-soft equality: under a
+    # 5 N squeeze it yields by ~1.8 mm, the fingers drift off-centre together and a held part
+    # slides and turns in the grip. The real gripper's linkage is rigid: make the coupling stiff.
+    for eq in spec.equalities:
+        eq.solref = [0.004, 1.0]
+        eq.solimp = [0.99, 0.999, 0.0005, 0.5, 2.0]
 
 
 def build_platform_spec(render_quality: RenderQuality = "fast", timestep: float = 0.002) -> mujoco.MjSpec:

@@ -6,6 +6,7 @@ import functools
 
 import mujoco
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from stair_bench.demos.servo import TcpServo
 from stair_bench.env import StairBenchEnv
@@ -38,14 +39,17 @@ def settle(env: StairBenchEnv, seconds: float, action: np.ndarray | None = None,
     return deepest
 
 
-def offset_goal(ins: Insertion, offset: np.ndarray, distance: float) -> np.ndarray:
-    """The held object's pose `distance` before the goal along the approach, shifted by `offset`."""
+def offset_goal(ins: Insertion, offset: np.ndarray, distance: float, angle: float = 0.0) -> np.ndarray:
+    """The held object's pose `distance` before the goal along the approach, shifted by
+    `offset` and turned by `angle` about `ins.angle_axis` (through the object's origin)."""
     pose = ins.goal.copy()
     pose[:3, 3] += offset - distance * ins.approach
+    if angle:
+        pose[:3, :3] = Rotation.from_rotvec(angle * np.asarray(ins.angle_axis)).as_matrix() @ pose[:3, :3]
     return pose
 
 
-def push(env: StairBenchEnv, seed: int, lateral: float, track_object: bool = False) -> dict:
+def push(env: StairBenchEnv, seed: int, lateral: float, track_object: bool = False, angle: float = 0.0) -> dict:
     """Stage the task's held object in its gripper above the goal, shifted sideways by
     `lateral` [m] along the tightest clearance, and push it along the approach with the arm
     (commanded `overshoot` past the goal). Returns what happened."""
@@ -56,10 +60,10 @@ def push(env: StairBenchEnv, seed: int, lateral: float, track_object: bool = Fal
         servo.stage_grip(ins0.support, ins0.support_pose)
         servo.hold(10)
     ins = env.task.insertion(env.data)
-    start = offset_goal(ins, lateral * ins.offset_dir, ins.start_distance)
+    start = offset_goal(ins, lateral * ins.offset_dir, ins.start_distance, angle)
     servo.stage_grip(ins.grip, start)
     if track_object:
-        servo.track(ins.grip)
+        servo.track(ins.grip, axis=ins.approach)
     geoms = object_geoms(env)
     servo.hold(20)  # let the squeeze build and the servo's integral correction settle
     deepest = [0.0]
@@ -68,7 +72,7 @@ def push(env: StairBenchEnv, seed: int, lateral: float, track_object: bool = Fal
         deepest[0] = max(deepest[0], max_penetration(data, geoms))
 
     grip_side = ins.grip.side
-    end = offset_goal(ins, lateral * ins.offset_dir, -ins.overshoot)
+    end = offset_goal(ins, lateral * ins.offset_dir, -ins.overshoot, angle)
     tcp_end = end @ ins.grip.tcp_in_object
     steps = max(15, round((ins.start_distance + ins.overshoot) / PUSH_SPEED * 30))
     servo.move({grip_side: tcp_end}, steps, callback=watch)

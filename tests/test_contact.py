@@ -3,37 +3,52 @@
 For each task the held object is put in its gripper above the target (state setting), then
 the arm pushes it along the approach through mink IK and its own position servos, commanded
 a few millimetres past the goal. Aligned, it must go in; offset by twice the capture range
-(clearance plus any lead-in) it must be blocked with no geom sinking more than 0.5 mm.
+(clearance plus any lead-in), or turned by twice the angular tolerance, it must be blocked,
+with no geom sinking more than 0.5 mm into another.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from tests.task_helpers import PAPER_TASKS, push, state_env, transport
 
-KNOWN_JAM = {"open_lock": "the key jams in the 0.5 mm keyhole: the servo aligns the wrist, not the key"}
+SEEDS = [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)]
 
 
-@pytest.mark.parametrize("task", PAPER_TASKS)
-def test_aligned_object_goes_in(task):
-    if task in KNOWN_JAM:
-        pytest.xfail(KNOWN_JAM[task])
+def _insertion(task: str):
     env = state_env(task)
-    result = push(env, seed=0, lateral=0.0)
+    env.reset(seed=0)
+    return env, env.task.insertion(env.data)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_aligned_object_goes_in(task, seed):
+    env, _ = _insertion(task)
+    result = push(env, seed=seed, lateral=0.0)
     assert result["finite"]
     assert result["done"], "aligned, the object should go in"
     assert result["penetration"] < 5e-4
 
 
+@pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("task", PAPER_TASKS)
-def test_offset_object_is_blocked(task):
-    env = state_env(task)
-    env.reset(seed=0)
-    ins = env.task.insertion(env.data)
-    result = push(env, seed=0, lateral=2 * ins.clearance)
+def test_offset_object_is_blocked(task, seed):
+    env, ins = _insertion(task)
+    result = push(env, seed=seed, lateral=2 * ins.clearance)
     assert result["finite"]
-    assert not result["done"], "offset by twice the clearance, the object must not go in"
+    assert not result["done"], "offset by twice the capture range, the object must not go in"
+    assert result["penetration"] < 5e-4
+
+
+@pytest.mark.parametrize("task", ["stack_lego", "insert_pen_cap", "coin_into_safe", "open_lock"])
+def test_misoriented_object_is_blocked(task):
+    env, ins = _insertion(task)
+    assert ins.angle_tolerance is not None
+    result = push(env, seed=0, lateral=0.0, angle=2 * ins.angle_tolerance)
+    assert not result["done"], f"turned {np.rad2deg(2 * ins.angle_tolerance):.1f} deg, it must not go in"
     assert result["penetration"] < 5e-4
 
 

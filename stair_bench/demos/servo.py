@@ -53,25 +53,32 @@ class TcpServo:
 
     def _reset_correction(self) -> None:
         self.correction = {side: (np.zeros(3), np.zeros(3)) for side in ARM_SIDES}
-        self.tracked: dict[str, tuple[int, np.ndarray]] = {}
+        self.tracked: dict[str, tuple[int, np.ndarray, np.ndarray | None]] = {}
 
-    def track(self, grip: Grip) -> None:
+    def track(self, grip: Grip, axis: np.ndarray | None = None) -> None:
         """Correct that arm on the held object's pose rather than its TCP's, as a teleoperator
-        aligns the key, not the wrist: slip in the grip is corrected too."""
+        aligns the key, not the wrist: slip in the grip is corrected too. Along `axis` (the
+        approach of a push) the TCP's own error is used instead, so that an object blocked by
+        its target does not wind the correction up into a harder push."""
         env = self.env.unwrapped
-        self.tracked[grip.side] = (env.model.body(grip.body).id, grip.tcp_in_object)
+        unit = None if axis is None else np.asarray(axis, float) / np.linalg.norm(axis)
+        self.tracked[grip.side] = (env.model.body(grip.body).id, grip.tcp_in_object, unit)
 
     def _update_correction(self, side: str) -> None:
         env = self.env.unwrapped
-        if side in self.tracked:
-            body, tcp_in_object = self.tracked[side]
-            virtual = body_pose(env.data, body) @ tcp_in_object
-            pos, rot = virtual[:3, 3], virtual[:3, :3]
-        else:
-            pos, rot = env.robot.tcp_pose(env.data, side)
         cmd = self.commanded[side]
+        tcp_pos, tcp_rot = env.robot.tcp_pose(env.data, side)
+        err_p = cmd[:3, 3] - tcp_pos
+        rot = tcp_rot
+        if side in self.tracked:
+            body, tcp_in_object, axis = self.tracked[side]
+            virtual = body_pose(env.data, body) @ tcp_in_object
+            obj_err = cmd[:3, 3] - virtual[:3, 3]
+            if axis is not None:
+                obj_err += (err_p - obj_err) @ axis * axis
+            err_p, rot = obj_err, virtual[:3, :3]
         dp, dr = self.correction[side]
-        dp = dp + self.gain * (cmd[:3, 3] - pos)
+        dp = dp + self.gain * err_p
         dr = dr + self.gain * Rotation.from_matrix(cmd[:3, :3] @ rot.T).as_rotvec()
         lim_p, lim_r = self.max_correction
         dp *= min(1.0, lim_p / max(np.linalg.norm(dp), 1e-12))

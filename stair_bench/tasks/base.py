@@ -49,6 +49,8 @@ class Insertion:
     offset_dir: np.ndarray  # (3,) world unit vector in which the capture range is smallest
     done: str  # the key condition that turns true once the object is in / placed
     overshoot: float = 0.005  # [m] the push commands this far past the goal
+    angle_tolerance: float | None = None  # [rad] largest misorientation that still goes in, if tight
+    angle_axis: np.ndarray | None = None  # (3,) world axis of that misorientation
     support: Grip | None = None  # an object the other arm holds still meanwhile
     support_pose: np.ndarray | None = None  # (4, 4) its world pose
 
@@ -74,8 +76,10 @@ class Task(abc.ABC):
     arms: ClassVar[tuple[str, ...]]  # the arms that act, e.g. ("right",) or ("left", "right")
     instruction: ClassVar[str]
     max_episode_steps: ClassVar[int]  # control steps at CONTROL_HZ
-    #: Physics substeps per control step; the timestep is 1 / (CONTROL_HZ * substeps).
-    physics_substeps: ClassVar[int] = 17
+    #: Physics substeps per control step; the timestep is 1 / (CONTROL_HZ * substeps) = 0.98 ms.
+    #: The stiff task contacts (time constant 4 ms, objects.py) need at least ~4 steps per time
+    #: constant with light parts: at 2 ms a 14 g brick pinched by the gripper chatters and turns.
+    physics_substeps: ClassVar[int] = 34
     #: The figures that make the task hard (clearances, depths, angles), for docs and `tasks`.
     tolerances: ClassVar[dict[str, float]] = {}
     #: States `construct` can build: "solved*" ones are successes once settled, the rest are

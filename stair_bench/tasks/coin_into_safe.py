@@ -55,7 +55,7 @@ SAFE_X, SAFE_Y = (0.33, 0.38), (-0.18, -0.12)
 STAND_X, STAND_Y = (0.26, 0.31), (-0.37, -0.31)
 YAW_RANGE = (-np.deg2rad(20), np.deg2rad(20))
 GRASP_ABOVE_CENTRE = 0.013  # TCP above the coin's centre: the pads hold its top edge
-INSERT_DEPTH = 0.0105  # coin's lowest point below the lid top when the arm lets go
+INSERT_DEPTH = 0.008  # coin's lowest point below the lid top when the arm lets go (pads 4 mm above it)
 REST_SPEED = 0.01
 
 
@@ -162,12 +162,16 @@ class CoinIntoSafe(Task):
     def key_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         touching = self._contacts.touching(data)
         x, y, z = self._coin_in_slot_frame(data)
-        in_slot = abs(x) < SLOT_HALF[0] and abs(y) < SLOT_HALF[1] and z < COIN_R - 0.001
+        in_slot = abs(x) < SLOT_HALF[0] and abs(y) < SLOT_HALF[1]
+        depth = COIN_R - z  # how far the coin's lowest point is below the lid's top
+        inside = self._inside(data)
         return {
             "grasped": self._fingers <= touching,
             "contact": self._safe in touching,
-            "entered": bool(in_slot or self._inside(data)),
-            "inside": self._inside(data),
+            "entered": bool((in_slot and depth > 0.001) or inside),
+            # Past the 3 mm lid by 3 mm: only a coin that matches the slot gets this far.
+            "through": bool((in_slot and depth > LID + 0.003) or inside),
+            "inside": inside,
         }
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
@@ -207,7 +211,10 @@ class CoinIntoSafe(Task):
             start_distance=0.02,
             clearance=SLOT_HALF[0] - COIN_HALF,
             offset_dir=slot[:3, 0],
-            done="entered",
+            done="through",
+            overshoot=0.002,
+            angle_tolerance=np.deg2rad(2.3),
+            angle_axis=slot[:3, 2].copy(),
         )
 
     def construct(self, data: mujoco.MjData, state: str) -> None:

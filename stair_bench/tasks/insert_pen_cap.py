@@ -191,6 +191,8 @@ class InsertPenCap(Task):
             clearance=CAP_BORE - PEN_R + PEN_R,  # radial clearance plus the rounded end's lead-in
             offset_dir=np.array([1.0, 0.0, 0.0]),
             done="capped",
+            angle_tolerance=COAXIAL_TOL,
+            angle_axis=np.cross(axis, [1.0, 0.0, 0.0]) / np.linalg.norm(np.cross(axis, [1.0, 0.0, 0.0])),
             support=self.pen_grip(),
             support_pose=pose_matrix(MEET, [1, 0, 0, 0]),
         )

@@ -192,8 +192,9 @@ class OpenLock(Task):
             axis=[0, 0, -1],
             range=[0, 0.005],
             limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-            stiffness=30.0,
-            springref=-0.002,
+            # Weak enough that a released key's own weight (~0.09 N) keeps the pin down.
+            stiffness=10.0,
+            springref=-0.001,
             damping=0.05,
         )
         part = Part(spec, pin, "lock_pin", LOCK_BRASS, steel)
@@ -331,11 +332,13 @@ class OpenLock(Task):
             grip=Grip("right", "key", np.linalg.inv(goal) @ tcp, width=2 * BOW[0]),
             goal=goal,
             approach=-hole[:3, 2],
-            start_distance=BLADE_LEN + 0.008,
+            start_distance=BLADE_LEN + 0.02,
             clearance=HOLE_HALF[0] - BLADE_HALF[0],
             offset_dir=hole[:3, 0],
             done="inserted",
             overshoot=0.002,
+            angle_tolerance=np.deg2rad(7.0),
+            angle_axis=hole[:3, 2].copy(),
             support=self.lock_grip(data),
             support_pose=body_pose(data, self._lock),
         )

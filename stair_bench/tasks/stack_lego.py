@@ -196,6 +196,9 @@ class StackLego(Task):
             clearance=HALF - WALL - PITCH / 2 - STUD_R + CHAMFER,
             offset_dir=goal[:3, 0],
             done="seated",
+            overshoot=0.002,
+            angle_tolerance=np.deg2rad(11.0),
+            angle_axis=goal[:3, 2].copy(),
         )
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
