@@ -43,8 +43,12 @@ def cmd_tasks(args: argparse.Namespace) -> None:
 
 
 def cmd_video(args: argparse.Namespace) -> None:
-    from stair_bench.video import scene_clip, write_video
+    from stair_bench.video import scene_clip, state_frame, write_image, write_video
 
+    if args.state is not None:
+        path = write_image(args.out, state_frame(args.task, args.seed, args.state, size=(args.height, args.width)))
+        print(f"wrote {path} (primary camera, {args.task} seed {args.seed}, state {args.state!r})")
+        return
     frames = scene_clip(args.task, args.seed, seconds=args.seconds, size=(args.height, args.width))
     path = write_video(args.out, frames)
     print(f"wrote {path} ({len(frames)} frames)")
@@ -87,7 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--height", type=int, default=360)
     p.add_argument("--width", type=int, default=640)
-    p.add_argument("out", help="output .mp4 (or .gif)")
+    p.add_argument(
+        "--state",
+        help="write one primary-camera frame (.png) of the start state ('start'), the solved state "
+        "('solved') or a near miss instead of a clip",
+    )
+    p.add_argument("out", help="output .mp4 (or .gif); .png with --state")
     p.set_defaults(func=cmd_video)
 
     p = sub.add_parser("view", help="open a task scene in MuJoCo's interactive viewer")

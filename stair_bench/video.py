@@ -34,6 +34,40 @@ def write_video(path: str | pathlib.Path, frames: Iterable[np.ndarray], fps: int
     return path
 
 
+def write_image(path: str | pathlib.Path, image: np.ndarray) -> pathlib.Path:
+    """Write one uint8 RGB frame as PNG (temporary file, then renamed)."""
+    import imageio.v2 as imageio
+
+    path = pathlib.Path(path)
+    if path.suffix.lower() != ".png":
+        raise ConfigError(f"a still frame is written as .png, got {str(path)!r}")
+    atomic_write(path, lambda tmp: imageio.imwrite(tmp, image, format="PNG"))
+    return path
+
+
+def state_frame(task: str, seed: int, state: str, size: tuple[int, int] = (360, 640)) -> np.ndarray:
+    """The primary camera on a task's start state ("start") or one of its constructed states
+    ("solved", near misses: see `Task.constructed_states`), after 1 s of settling."""
+    import mujoco
+
+    from stair_bench.env import StairBenchEnv
+
+    env = StairBenchEnv(task, obs_mode="state", render_mode="rgb_array", render_size=size, terminate_on_success=False)
+    valid = ("start", *env.task.constructed_states)
+    if state not in valid:
+        env.close()
+        raise ConfigError(f"task {env.task.name!r} has no state {state!r}; choose one of {list(valid)}")
+    env.reset(seed=seed)
+    if state != "start":
+        env.task.construct(env.data, state)
+        mujoco.mj_forward(env.model, env.data)
+        for _ in range(30):
+            env.step(env.robot.home_ctrl.astype(np.float32))
+    frame = env.render()
+    env.close()
+    return frame
+
+
 def _pad_to_blocks(frame: np.ndarray, block: int = 8) -> np.ndarray:
     """Pad with black to a multiple of the codec's macro block, instead of rescaling."""
     h, w = frame.shape[:2]

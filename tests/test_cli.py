@@ -84,3 +84,24 @@ def test_offline_without_menagerie_root_is_one_line(tmp_path):
     out = run_cli("video", "--task", "lift_block", str(tmp_path / "x.mp4"), env=env)
     assert out.returncode == 2
     assert "MENAGERIE_ROOT" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_video_state_writes_start_and_solved_frames(tmp_path):
+    for state in ("start", "solved"):
+        path = tmp_path / f"{state}.png"
+        assert (
+            main(["video", "--task", "stack_bowls", "--state", state, "--height", "90", "--width", "160", str(path)])
+            == 0
+        )
+        image = imageio.imread(path)
+        assert image.shape == (90, 160, 3) and image.std() > 5
+    start, solved = (imageio.imread(tmp_path / f"{s}.png").astype(int) for s in ("start", "solved"))
+    changed = (abs(start - solved).max(axis=2) > 30).mean()
+    assert changed > 0.002  # the small bowl moved into the large one
+
+
+def test_video_unknown_state_names_the_valid_ones(tmp_path):
+    out = run_cli("video", "--task", "open_lock", "--state", "opened", str(tmp_path / "x.png"))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "no state 'opened'" in out.stderr and "key_in_not_turned" in out.stderr
+    assert not (tmp_path / "x.png").exists()
