@@ -112,3 +112,31 @@ def test_idle_and_random_policies_never_succeed(task):
                     action = np.clip(home + rng.normal(0, 0.3, 14), env.action_space.low, env.action_space.high)
                 _, _, _, _, info = env.step(action.astype(np.float32))
                 assert not info["is_success"], (policy, seed)
+
+
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_decisive_motion_is_within_reach(task):
+    """The final approach of every randomised scene is reachable: IK from home, coming down
+    from 10 cm above as a plan would, meets the TCP poses at the goal and at the start of the
+    final motion (and the supporting arm's hold pose) to within 2 mm and 2 deg."""
+    from stair_bench.demos.ik import DualArmIK
+    from stair_bench.robot import arm_joints
+
+    env = state_env(task)
+    ik = DualArmIK()
+    for seed in range(5):
+        env.reset(seed=seed)
+        ins = env.task.insertion(env.data)
+        start = ins.goal.copy()
+        start[:3, 3] -= ins.start_distance * ins.approach
+        poses = [(ins.grip.side, ins.goal @ ins.grip.tcp_in_object), (ins.grip.side, start @ ins.grip.tcp_in_object)]
+        if ins.support is not None:
+            poses.append((ins.support.side, ins.support_pose @ ins.support.tcp_in_object))
+        for side, tcp in poses:
+            other = "left" if side == "right" else "right"
+            ik.set_joints(arm_joints(env.robot.home_ctrl))
+            ik.set_target(other, *ik.tcp_pose(other))
+            for lift in (0.10, 0.05, 0.0):
+                ik.set_target(side, tcp[:3, 3] + [0.0, 0.0, lift], tcp[:3, :3])
+                result = ik.solve(max_iters=300)
+            assert result.pos_error_m[side] < 2e-3 and result.rot_error_rad[side] < np.deg2rad(2), (seed, side)
