@@ -57,3 +57,27 @@ def test_grasp_holds_during_transport(task):
     env = state_env(task)
     slip = transport(env, seed=0)
     assert slip < 3e-3, f"the object moved {slip * 1000:.1f} mm in the grip"
+
+
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_alignment_phase_and_pose_error_follow_the_held_object(task):
+    """Not in the alignment phase at the start; in it once the object is held just before the
+    target; the pose error is finite (dx, dy, dz, angle) and shrinks towards the goal."""
+    from stair_bench.demos.servo import TcpServo
+    from tests.task_helpers import offset_goal
+
+    env, _ = _insertion(task)
+    assert not env.task.in_alignment(env.data)
+    far = env.task.pose_error(env.data)
+    servo = TcpServo(env)
+    ins = env.task.insertion(env.data)
+    if ins.support is not None:
+        servo.stage_grip(ins.support, ins.support_pose)
+        servo.hold(10)
+        ins = env.task.insertion(env.data)
+    servo.stage_grip(ins.grip, offset_goal(ins, np.zeros(3), min(ins.start_distance, 0.02)))
+    servo.hold(10)
+    near = env.task.pose_error(env.data)
+    assert near.shape == (4,) and np.isfinite(near).all()
+    assert env.task.in_alignment(env.data)
+    assert np.linalg.norm(near[:3]) < np.linalg.norm(far[:3])

@@ -161,7 +161,7 @@ class InsertPenCap(Task):
         if self._pen in self._cap_contacts.touching(data):
             return True
         d = self._mouth_error(data)
-        return bool(np.hypot(d[0], d[1]) < 0.025 and -0.002 < d[2] < 0.04)
+        return bool(np.hypot(d[0], d[1]) < 0.025 and -CAP_DEPTH < d[2] < 0.04)
 
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         return np.array([*self._mouth_error(data), self._axis_angle(data)])
