@@ -7,7 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 
-from stair_bench.errors import StairBenchError
+from stair_bench.errors import ConfigError, StairBenchError
 
 
 def _task_rows() -> list[dict[str, object]]:
@@ -43,8 +43,20 @@ def cmd_tasks(args: argparse.Namespace) -> None:
 
 
 def cmd_video(args: argparse.Namespace) -> None:
-    from stair_bench.video import scene_clip, state_frame, write_image, write_video
+    from stair_bench.video import demo_frames, scene_clip, state_frame, write_image, write_video
 
+    if not 1 <= len(args.paths) <= 2:
+        raise ConfigError("video takes [FILE] OUT: a demo file and an output .mp4, or just OUT with --task")
+    args.file, args.out = (None, *args.paths) if len(args.paths) == 1 else args.paths
+    if args.file is not None:
+        if args.task is not None or args.state is not None:
+            raise ConfigError("give either a demo FILE (with --demo) or --task, not both")
+        frames = demo_frames(args.file, args.demo)
+        path = write_video(args.out, frames)
+        print(f"wrote {path} ({len(frames)} frames of demo {args.demo}; top strip: grey transport, orange alignment)")
+        return
+    if args.task is None:
+        raise ConfigError("say what to film: a demo file (`video FILE --demo i OUT.mp4`) or `--task T`")
     if args.state is not None:
         path = write_image(args.out, state_frame(args.task, args.seed, args.state, size=(args.height, args.width)))
         print(f"wrote {path} (primary camera, {args.task} seed {args.seed}, state {args.state!r})")
@@ -52,6 +64,55 @@ def cmd_video(args: argparse.Namespace) -> None:
     frames = scene_clip(args.task, args.seed, seconds=args.seconds, size=(args.height, args.width))
     path = write_video(args.out, frames)
     print(f"wrote {path} ({len(frames)} frames)")
+
+
+def _tasks_arg(name: str) -> list[str]:
+    from stair_bench.tasks import get_task, paper_tasks
+
+    return [t.name for t in paper_tasks()] if name == "all" else [get_task(name).name]
+
+
+def cmd_generate(args: argparse.Namespace) -> None:
+    from stair_bench.demos.generate import generate
+    from stair_bench.demos.styles import get_style
+
+    get_style(args.style)
+    tasks = _tasks_arg(args.task)
+    if args.episodes < 1 or args.workers < 1 or args.image_size < 16:
+        raise ConfigError("--episodes and --workers must be >= 1 and --image-size >= 16")
+    for task in tasks:
+        path = generate(
+            task,
+            args.style,
+            args.episodes,
+            seed=args.seed,
+            out=args.out,
+            workers=args.workers,
+            image_size=args.image_size,
+            images=not args.no_images,
+        )
+        print(f"wrote {path}")
+
+
+def cmd_stats(args: argparse.Namespace) -> None:
+    from stair_bench.data.stats import file_stats, format_stats, plot_stats, public
+
+    resample = None
+    if args.resample is not None:
+        try:
+            r, lam = (float(v) for v in args.resample.split(","))
+        except ValueError:
+            raise ConfigError(f"--resample takes 'r,lambda' (e.g. 0.5,2), got {args.resample!r}") from None
+        resample = (r, lam)
+    rows = [file_stats(path, resample) for path in args.files]
+    if args.plot:
+        plot_stats(rows, args.plot)
+    if args.json:
+        print(json.dumps([public(r) for r in rows], indent=2))
+    else:
+        print(format_stats(rows))
+    if args.plot:
+        print(f"wrote {args.plot}", file=sys.stderr if args.json else sys.stdout)
 
 
 def cmd_view(args: argparse.Namespace) -> None:
@@ -85,8 +146,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list of objects")
     p.set_defaults(func=cmd_tasks)
 
-    p = sub.add_parser("video", help="record a short clip of a task scene")
-    p.add_argument("--task", required=True)
+    p = sub.add_parser("generate", help="write scripted demonstrations to DIR/<task>/<style>.h5")
+    p.add_argument("--task", default="all", help="a task name, or 'all' (the six paper tasks)")
+    p.add_argument("--style", required=True, help="fluent or deliberate")
+    p.add_argument("--episodes", type=int, default=10, help="successful demos per task")
+    p.add_argument("--seed", type=int, default=0, help="demo i first tries env seed SEED + i")
+    p.add_argument("--out", default="data", help="output folder DIR")
+    p.add_argument("--workers", type=int, default=1, help="processes (the result does not depend on it)")
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--no-images", action="store_true", help="record states only (fast)")
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")
+    p.add_argument("files", nargs="+", metavar="FILE")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", metavar="OUT.png", help="Fig. 4-style figure of the alignment states")
+    p.add_argument("--resample", metavar="r,lambda", help="also the effective alignment count after up-weighting")
+    p.set_defaults(func=cmd_stats)
+
+    p = sub.add_parser("video", help="a recorded demo (FILE --demo i) or a short clip of a task scene")
+    p.add_argument("paths", nargs="*", metavar="[FILE] OUT", help="a demo file written by `generate`, and the output")
+    p.add_argument("--demo", type=int, default=0, help="which demo of FILE")
+    p.add_argument("--task")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--height", type=int, default=360)
@@ -96,7 +177,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="write one primary-camera frame (.png) of the start state ('start'), the solved state "
         "('solved') or a near miss instead of a clip",
     )
-    p.add_argument("out", help="output .mp4 (or .gif); .png with --state")
     p.set_defaults(func=cmd_video)
 
     p = sub.add_parser("view", help="open a task scene in MuJoCo's interactive viewer")
@@ -115,7 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    # `video FILE --demo i OUT.mp4`: argparse stops taking positionals at the first option.
+    if args.command == "video" and extra and not any(e.startswith("-") for e in extra):
+        args.paths += extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         args.func(args)
     except StairBenchError as e:

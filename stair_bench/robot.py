@@ -61,6 +61,7 @@ class Platform:
     gripper_kv: float
     gripper_force_limit: float
     finger_damping: float
+    arm_kp_scale: float
 
 
 @functools.lru_cache(maxsize=1)
@@ -101,6 +102,7 @@ def load_platform() -> Platform:
         gripper_kv=cfg["gripper"]["kv_n_s_per_m"],
         gripper_force_limit=cfg["gripper"]["force_limit_n"],
         finger_damping=cfg["gripper"]["finger_damping_n_s_per_m"],
+        arm_kp_scale=cfg["arm_servo"]["kp_scale"],
     )
 
 
@@ -145,7 +147,19 @@ def _arm_spec(quality: RenderQuality) -> mujoco.MjSpec:
     elif quality != "full":
         raise ConfigError(f"render_quality must be 'fast' or 'full', got {quality!r}")
     _set_gripper_servo(spec, load_platform())
+    _set_arm_servos(spec, load_platform())
     return spec
+
+
+def _set_arm_servos(spec: mujoco.MjSpec, platform: Platform) -> None:
+    """Scale Menagerie's joint servo gains (kp by kp_scale, kv by its square root, so the
+    damping ratio stays): see platform.toml [arm_servo] for why."""
+    for joint in ARM_JOINTS:
+        act = spec.actuator(joint)
+        kp = act.gainprm[0] * platform.arm_kp_scale
+        kv = -act.biasprm[2] * np.sqrt(platform.arm_kp_scale)
+        act.gainprm[0] = kp
+        act.biasprm[:3] = [0.0, -kp, -kv]
 
 
 def _set_gripper_servo(spec: mujoco.MjSpec, platform: Platform) -> None:

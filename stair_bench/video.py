@@ -120,3 +120,28 @@ def scene_clip(
         frames.append(side_by_side([env.render(), np.concatenate(wrists, axis=0)], size[0]))
     env.close()
     return frames
+
+
+PHASE_COLOURS = {0: (90, 90, 90), 1: (235, 120, 20)}  # transport grey, alignment orange
+
+
+def demo_frames(path: str | pathlib.Path, demo: int, height: int = 256) -> list[np.ndarray]:
+    """A recorded demo's camera views side by side, over a strip that shows its phase
+    (grey transport, orange alignment; white at key moments)."""
+    from stair_bench.data.reader import DemoFile
+
+    with DemoFile(path) as f:
+        if not 0 <= demo < len(f):
+            raise ConfigError(f"{path} holds demos 0..{len(f) - 1}, not {demo}")
+        cams = [c for c in ("primary", "left_wrist", "right_wrist") if c in f.cameras]
+        if not cams:
+            raise ConfigError(f"{path} was generated with --no-images: there are no views to show")
+        d = f.demo(demo)
+    strip = max(6, height // 24)
+    frames = []
+    for t in range(len(d["actions"])):
+        row = side_by_side([d[f"obs/{c}"][t] for c in cams], height)
+        bar = np.empty((strip, row.shape[1], 3), np.uint8)
+        bar[:] = (255, 255, 255) if d["key_moment"][t] else PHASE_COLOURS[int(d["phase"][t])]
+        frames.append(np.concatenate([bar, row], axis=0))
+    return frames

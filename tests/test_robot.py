@@ -23,8 +23,10 @@ def test_two_arms_with_menagerie_actuators(models):
     names = [model.actuator(int(i)).name for i in arm.actuator_ids]
     assert names[:7] == [f"left/joint{i}" for i in range(1, 7)] + ["left/gripper"]
     assert names[7:] == [f"right/joint{i}" for i in range(1, 7)] + ["right/gripper"]
-    # Menagerie's gains and ranges survive the attach.
-    assert model.actuator_gainprm[arm.actuator_ids[0], 0] == pytest.approx(80.0)
+    # Menagerie's gains, scaled by platform.toml's [arm_servo] (kv by the root), and ranges.
+    scale = robot.load_platform().arm_kp_scale
+    assert model.actuator_gainprm[arm.actuator_ids[0], 0] == pytest.approx(80.0 * scale)
+    assert model.actuator_biasprm[arm.actuator_ids[4], 2] == pytest.approx(-1.5 * np.sqrt(scale))
     assert model.actuator_ctrlrange[arm.actuator_ids[6]].tolist() == pytest.approx([0.0, 0.035])
     assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     assert model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC

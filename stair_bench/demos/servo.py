@@ -40,7 +40,11 @@ class TcpServo:
     `max_correction` so that a blocked arm does not wind up.
     """
 
-    gain = 0.3  # fraction of the measured error added to the correction per control step
+    gain = 0.12  # fraction of the measured error added to the correction per control step
+    #: [m per control step] the correction integrates only while the commanded TCP moves slower
+    #: than this (2 cm/s): in fast moves the error is the servos' dynamic lag, which ends with
+    #: the move, and integrating it would wind the correction up into an overshoot.
+    integrate_below = 0.02 / 30
     max_correction = (0.008, np.deg2rad(4.0))  # (m, rad)
 
     def __init__(self, env) -> None:
@@ -50,6 +54,8 @@ class TcpServo:
         self.ik.set_joints(arm_joints(self.action))
         self.commanded = {side: self._pose(*self.ik.tcp_pose(side)) for side in ARM_SIDES}
         self._reset_correction()
+        #: Called as on_step(action, env.step's result) after every control step (recording).
+        self.on_step = None
 
     def _reset_correction(self) -> None:
         self.correction = {side: (np.zeros(3), np.zeros(3)) for side in ARM_SIDES}
@@ -63,6 +69,15 @@ class TcpServo:
         env = self.env.unwrapped
         unit = None if axis is None else np.asarray(axis, float) / np.linalg.norm(axis)
         self.tracked[grip.side] = (env.model.body(grip.body).id, grip.tcp_in_object, unit)
+
+    def untrack(self, side: str) -> None:
+        """Correct that arm on its TCP again (after a release)."""
+        self.tracked.pop(side, None)
+
+    def set_gripper(self, commands: dict[str, float]) -> None:
+        """Change gripper commands from the next control step on."""
+        for side, value in commands.items():
+            self.action[GRIPPER_INDEX[SIDE_INDEX[side]]] = value
 
     def _update_correction(self, side: str) -> None:
         env = self.env.unwrapped
@@ -121,27 +136,35 @@ class TcpServo:
         gripper: dict[str, float] | None = None,
         callback=None,
         correct: bool = True,
+        smooth: bool = False,
     ) -> None:
-        """Move the TCPs of `targets` linearly to their (4, 4) poses over `steps` control steps
-        (the other arm holds its commanded pose)."""
+        """Move the TCPs of `targets` to their (4, 4) poses over `steps` control steps (the
+        other arm holds its commanded pose): at constant speed, or easing in and out."""
         start = {side: self.commanded[side].copy() for side in targets}
-        for side, value in (gripper or {}).items():
-            self.action[GRIPPER_INDEX[SIDE_INDEX[side]]] = value
+        self.set_gripper(gripper or {})
         for k in range(1, steps + 1):
             s = k / steps
+            if smooth:
+                s = s * s * (3 - 2 * s)
+            fast = set()
             for side, goal in targets.items():
                 pose = np.eye(4)
                 pose[:3, 3] = (1 - s) * start[side][:3, 3] + s * goal[:3, 3]
                 pose[:3, :3] = _slerp_rot(start[side][:3, :3], goal[:3, :3], s)
+                if np.linalg.norm(pose[:3, 3] - self.commanded[side][:3, 3]) > self.integrate_below:
+                    fast.add(side)
                 self.commanded[side] = pose
             for side in ARM_SIDES:
-                if correct:
+                if correct and side not in fast:
                     self._update_correction(side)
                 self._set_ik_target(side, self.commanded[side], correct)
             for _ in range(3):
                 joints = self.ik.step()
             self.action = with_arm_joints(self.action, joints)
-            self.env.step(self.action.astype(np.float32))
+            action = self.action.astype(np.float32)
+            result = self.env.step(action)
+            if self.on_step is not None:
+                self.on_step(action, result)
             if callback is not None:
                 callback(self.env.unwrapped.data)
 

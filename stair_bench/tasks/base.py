@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import ClassVar, Literal
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, ClassVar, Literal
 
 import mujoco
 import numpy as np
 
 from stair_bench.robot import DualArm, load_platform
+
+if TYPE_CHECKING:
+    from stair_bench.demos.plan import Segment
 
 Level = Literal["easy", "middle", "hard", "reference"]
 LEVELS: tuple[str, ...] = ("easy", "middle", "hard")
@@ -159,6 +163,11 @@ class Task(abc.ABC):
         """The decisive motion from this state's object poses (see `Insertion`). Every paper
         task defines it; the contact-fidelity tests and scripted plans need it."""
         raise NotImplementedError(f"task {self.name!r} defines no insertion")
+
+    def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
+        """The scripted demonstration: a generator of `demos.plan.Segment`s, resumed after each
+        one has run, so it plans from the object poses of that moment. Every paper task has one."""
+        raise NotImplementedError(f"task {self.name!r} has no scripted plan")
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         """Set the objects' qpos to one of `constructed_states` (for tests and tools only:

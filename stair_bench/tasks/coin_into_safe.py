@@ -17,7 +17,9 @@ Randomisation
     Safe centre x in [0.33, 0.38] m, y in [-0.18, -0.12] m, yaw +-20 deg; stand x in
     [0.26, 0.31] m, y in [-0.37, -0.31] m, yaw +-20 deg. The coin starts in the stand.
 Success
-    The whole coin is inside the safe (below the lid's underside, within the walls), at rest,
+    The whole coin is inside the safe (below the lid's underside, within the walls), fallen
+    to the lower half of the safe (a dropped coin may roll on its edge for seconds there, and
+    the closed safe keeps it, so rest is not asked),
     and the right gripper has let go. A coin on the lid or stuck in the slot is not a success.
 Alignment phase
     The coin's lowest point is within 20 mm (horizontally) of the slot's centre and less than
@@ -26,11 +28,14 @@ Alignment phase
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import ClassVar
 
 import mujoco
 import numpy as np
 
+from stair_bench.demos import plan
+from stair_bench.demos.plan import Segment
 from stair_bench.tasks import register
 from stair_bench.tasks.base import (
     ContactProbe,
@@ -56,7 +61,6 @@ STAND_X, STAND_Y = (0.26, 0.31), (-0.37, -0.31)
 YAW_RANGE = (-np.deg2rad(20), np.deg2rad(20))
 GRASP_ABOVE_CENTRE = 0.013  # TCP above the coin's centre: the pads hold its top edge
 INSERT_DEPTH = 0.008  # coin's lowest point below the lid top when the arm lets go (pads 4 mm above it)
-REST_SPEED = 0.01
 
 
 def _coin_rotation(normal: np.ndarray) -> np.ndarray:
@@ -175,11 +179,10 @@ class CoinIntoSafe(Task):
         }
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
-        speed = self.speed(data, "coin")
         cond = {
             "inside": self._inside(data),
             "released": not (self._fingers & self._contacts.touching(data)),
-            "at_rest": speed < REST_SPEED,
+            "fallen": self._coin_in_slot_frame(data)[2] < -SAFE_H / 2,
         }
         return Evaluation(all(cond.values()), cond)
 
@@ -216,6 +219,23 @@ class CoinIntoSafe(Task):
             angle_tolerance=np.deg2rad(2.3),
             angle_axis=slot[:3, 2].copy(),
         )
+
+    def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
+        """Pinch the coin's top edge straight down, lift it out of the stand, turn it to the
+        slot, lower it in past the lid and let go."""
+        coin = body_pose(data, self._coin)
+        normal = coin[:3, 2]
+        tcp = np.eye(4)
+        tcp[:3, :3] = tilted_down(float(np.arctan2(normal[1], normal[0])) - np.pi / 2, pitch=0.0)
+        tcp[:3, 3] = coin[:3, 3] + np.array([0, 0, GRASP_ABOVE_CENTRE])
+        grip = Grip("right", "coin", np.linalg.inv(coin) @ tcp, width=2 * COIN_HALF)
+        # Straight down, the PiPER reaches only ~0.1 m up: carry just over the safe's lid.
+        yield from plan.pick(grip, tcp, lift=0.07)
+        ins = self.insertion(data)
+        achieved = plan.held_tcp(data, grip)
+        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
+        yield from plan.insert(data, ins, achieved, goal, above=0.005, speed=0.01, entry=INSERT_DEPTH)
+        yield from plan.release(data, "right", [0.0, 0.0, 0.02])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         slot = self._slot_frame(data)

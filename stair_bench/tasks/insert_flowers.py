@@ -25,11 +25,14 @@ Alignment phase
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import ClassVar
 
 import mujoco
 import numpy as np
 
+from stair_bench.demos import plan
+from stair_bench.demos.plan import Segment
 from stair_bench.tasks import register
 from stair_bench.tasks.base import (
     ContactProbe,
@@ -187,6 +190,20 @@ class InsertFlowers(Task):
             offset_dir=np.array([1.0, 0.0, 0.0]),
             done="inserted",
         )
+
+    def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
+        """Pinch the stem, draw the flower up out of its holder, thread it into the neck, let go."""
+        flower = body_pose(data, self._flower)
+        tcp = np.eye(4)
+        tcp[:3, :3] = tilted_down(heading_from_base("right", flower[:2, 3]))
+        tcp[:3, 3] = flower[:3, 3] + flower[:3, 2] * GRASP_ON_STEM
+        grip = Grip("right", "flower", np.linalg.inv(flower) @ tcp, width=2 * STEM_R)
+        yield from plan.pick(grip, tcp, lift=HOLDER_TOP + 0.03)
+        ins = self.insertion(data)
+        achieved = plan.held_tcp(data, grip)
+        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
+        yield from plan.insert(data, ins, achieved, goal, entry=GOAL_DEPTH)
+        yield from plan.release(data, "right", [0.0, 0.0, 0.04])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         if state == "solved":  # standing in the vase, bottom on its floor

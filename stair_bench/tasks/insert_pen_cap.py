@@ -25,11 +25,15 @@ Alignment phase
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Iterator
 from typing import ClassVar
 
 import mujoco
 import numpy as np
 
+from stair_bench.demos import plan
+from stair_bench.demos.plan import Segment
 from stair_bench.tasks import register
 from stair_bench.tasks.base import (
     ContactProbe,
@@ -196,6 +200,33 @@ class InsertPenCap(Task):
             support=self.pen_grip(),
             support_pose=pose_matrix(MEET, [1, 0, 0, 0]),
         )
+
+    def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
+        """Left: draw the pen up out of its cup and hold it upright at MEET. Right: pick the
+        cap, bring it over the pen's end, push it on, let go."""
+        pen = body_pose(data, self._pen)
+        tcp = np.eye(4)
+        tcp[:3, :3] = tilted_down(heading_from_base("left", pen[:2, 3]))
+        tcp[:3, 3] = pen[:3, 3] + pen[:3, 2] * PEN_GRASP
+        grip = Grip("left", "pen", np.linalg.inv(pen) @ tcp, width=2 * PEN_R)
+        yield from plan.pick(grip, tcp, lift=CUP_TOP + 0.04)
+        achieved = plan.held_tcp(data, grip)
+        nominal = self.pen_grip()
+        meet = plan.about_axis(pose_matrix(MEET, [1, 0, 0, 0]), achieved, nominal.tcp_in_object, fold=0)
+        held = dataclasses.replace(grip, tcp_in_object=achieved)
+        yield Segment("present pen", "transport", {"left": meet @ achieved}, track=held, pause=0.2)
+
+        cap = body_pose(data, self._cap)
+        tcp = np.eye(4)
+        tcp[:3, :3] = tilted_down(heading_from_base("right", cap[:2, 3]))
+        tcp[:3, 3] = cap[:3, 3] + cap[:3, 2] * CAP_GRASP
+        grip = Grip("right", "cap", np.linalg.inv(cap) @ tcp, width=2 * (CAP_BORE + CAP_WALL))
+        yield from plan.pick(grip, tcp, lift=0.06)
+        ins = self.insertion(data)
+        achieved = plan.held_tcp(data, grip)
+        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
+        yield from plan.insert(data, ins, achieved, goal, above=0.01, entry=GOAL_OVERLAP)
+        yield from plan.release(data, "right", -0.04 * ins.approach)
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         cup = body_pose(data, self._cup)

@@ -33,11 +33,15 @@ Alignment phase
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Iterator
 from typing import ClassVar
 
 import mujoco
 import numpy as np
 
+from stair_bench.demos import plan
+from stair_bench.demos.plan import Segment
 from stair_bench.tasks import register
 from stair_bench.tasks.base import (
     ContactProbe,
@@ -49,6 +53,7 @@ from stair_bench.tasks.base import (
     heading_from_base,
     pose_matrix,
     tilted_down,
+    yaw_matrix,
     yaw_quat,
 )
 from stair_bench.tasks.objects import BRASS, METAL, PLASTIC, WOOD, Material, Part
@@ -342,6 +347,29 @@ class OpenLock(Task):
             support=self.lock_grip(data),
             support_pose=body_pose(data, self._lock),
         )
+
+    def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
+        """Left: grip the lock's body and hold it. Right: pick the key by its bow straight
+        down, thread the blade into the keyhole, push it home and turn it a quarter turn."""
+        support = self.lock_grip(data)
+        yield from plan.grasp(support, body_pose(data, self._lock) @ support.tcp_in_object)
+        key = body_pose(data, self._key)
+        across = key[:3, 0]
+        tcp = np.eye(4)
+        tcp[:3, :3] = tilted_down(float(np.arctan2(across[1], across[0])) - np.pi / 2, pitch=0.0)
+        tcp[:3, 3] = key[:3, 3] + key[:3, 2] * KEY_GRASP
+        grip = Grip("right", "key", np.linalg.inv(key) @ tcp, width=2 * BOW[0])
+        # Straight down the PiPER reaches only ~0.1 m up: lift just clear of the lock's top.
+        yield from plan.pick(grip, tcp, lift=0.062)
+        ins = self.insertion(data)
+        achieved = plan.held_tcp(data, grip)
+        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=2)
+        yield from plan.insert(data, ins, achieved, goal, above=0.0, speed=0.01, entry=BLADE_LEN)
+        turned = goal.copy()
+        turned[:3, :3] = goal[:3, :3] @ yaw_matrix(np.pi / 2)
+        turned[:3, 3] += goal[:3, 2] * -ins.overshoot
+        held = dataclasses.replace(grip, tcp_in_object=achieved)
+        yield Segment("turn", "alignment", {"right": turned @ achieved}, speed=0.05, track=held, pause=0.5)
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         hole = self._keyhole(data)

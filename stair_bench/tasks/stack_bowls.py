@@ -23,11 +23,14 @@ Alignment phase
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import ClassVar
 
 import mujoco
 import numpy as np
 
+from stair_bench.demos import plan
+from stair_bench.demos.plan import Segment
 from stair_bench.tasks import register
 from stair_bench.tasks.base import (
     ContactProbe,
@@ -173,6 +176,17 @@ class StackBowls(Task):
             offset_dir=np.array([1.0, 0.0, 0.0]),
             done="placed",
         )
+
+    def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
+        """Pinch the small bowl's rim, carry it over the large one, lower it in, let go."""
+        small_xy = data.xpos[self._small, :2].copy()
+        grip = _rim_grip(SMALL, small_xy)
+        yield from plan.pick(grip, pose_matrix([*small_xy, 0.0], [1, 0, 0, 0]) @ grip.tcp_in_object)
+        ins = self.insertion(data)
+        achieved = plan.held_tcp(data, grip)
+        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
+        yield from plan.insert(data, ins, achieved, goal, speed=0.06, entry=0.01)
+        yield from plan.release(data, "right", [0.0, 0.0, 0.05])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         large = body_pose(data, self._large)

@@ -25,12 +25,15 @@ Alignment phase
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import ClassVar
 
 import mujoco
 import numpy as np
 import trimesh
 
+from stair_bench.demos import plan
+from stair_bench.demos.plan import Segment
 from stair_bench.tasks import register
 from stair_bench.tasks.base import (
     ContactProbe,
@@ -77,6 +80,19 @@ def _stud_mesh(x: float, y: float, z0: float) -> trimesh.Trimesh:
 
 def _yaw_of(rot: np.ndarray) -> float:
     return float(np.arctan2(rot[1, 0], rot[0, 0]))
+
+
+def _face_grip(brick: np.ndarray) -> Grip:
+    """Pinch the brick (at world pose `brick`) by two opposite faces, the gripper tilted along
+    the brick axis nearest to the arm's heading, so the fingers close flat with the closing
+    axis level."""
+    yaw = _yaw_of(brick[:3, :3])
+    heading = heading_from_base("right", brick[:2, 3])
+    tilt_dir = yaw + np.pi / 2 * np.round((heading - yaw) / (np.pi / 2))
+    tcp = np.eye(4)
+    tcp[:3, :3] = tilted_down(tilt_dir)
+    tcp[:3, 3] = brick[:3, 3] + brick[:3, 2] * GRASP_HEIGHT
+    return Grip("right", "lego_brick", np.linalg.inv(brick) @ tcp, width=2 * HALF)
 
 
 def _quarter_error(a: float, b: float) -> float:
@@ -179,17 +195,8 @@ class StackLego(Task):
     # --- decisive motion and constructed states ---------------------------------------------
     def insertion(self, data: mujoco.MjData) -> Insertion:
         goal = self._seat(data)
-        # Tilt the gripper along the brick axis nearest to the arm's heading, so the fingers
-        # close flat on two faces with the closing axis level.
-        base_yaw = _yaw_of(goal[:3, :3])
-        heading = heading_from_base("right", goal[:2, 3])
-        tilt_dir = base_yaw + np.pi / 2 * np.round((heading - base_yaw) / (np.pi / 2))
-        tcp = np.eye(4)
-        tcp[:3, :3] = tilted_down(tilt_dir)
-        tcp[:3, 3] = goal[:3, 3] + goal[:3, 2] * GRASP_HEIGHT
-        grip_pose = np.linalg.inv(goal) @ tcp
         return Insertion(
-            grip=Grip("right", "lego_brick", grip_pose, width=2 * HALF),
+            grip=_face_grip(goal),
             goal=goal,
             approach=np.array([0.0, 0.0, -1.0]),
             start_distance=0.04,
@@ -200,6 +207,17 @@ class StackLego(Task):
             angle_tolerance=np.deg2rad(11.0),
             angle_axis=goal[:3, 2].copy(),
         )
+
+    def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
+        """Pinch the loose brick by two faces, carry it over the base, press it on, let go."""
+        brick = body_pose(data, self._brick)
+        grip = _face_grip(brick)
+        yield from plan.pick(grip, brick @ grip.tcp_in_object)
+        ins = self.insertion(data)
+        achieved = plan.held_tcp(data, grip)
+        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=4)
+        yield from plan.insert(data, ins, achieved, goal, entry=STUD_H)
+        yield from plan.release(data, "right", [0.0, 0.0, 0.05])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         seat = self._seat(data)

@@ -1,0 +1,141 @@
+"""Demonstration styles (paper Sec. 3.1): one transform over any task's plan.
+
+Both styles keep the plan's transport segments as they are. They differ in the alignment:
+
+* fluent: an efficient expert. The final approach runs at transport pace and the insertion
+  is one direct push at `align_speed`.
+* deliberate: stops above the target and looks, comes in slowly in small corrective steps,
+  pauses at contact; in a fraction of episodes (`offset_prob`) it first comes in with a mild
+  offset in position and angle, sees it, and recovers.
+
+A style never changes where a plan ends up, only how it gets there, so success stays with
+the plan and the alignment fraction is what the style changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stair_bench.demos.plan import RELEASE_PAUSE, TRANSPORT_SPEED, Segment, shifted
+from stair_bench.errors import UnknownNameError
+
+
+@dataclasses.dataclass(frozen=True)
+class Style:
+    name: str
+    align_speed: float | None  # [m/s] of the insertion push at most (None: the plan's)
+    approach_speed: float  # [m/s] of the final approach to the insertion start
+    hover: float = 0.0  # [m] the approach first stops this far further out, and looks
+    look_pause: float = 0.0  # [s] paused there
+    steps_in: int = 1  # the push is made in this many steps...
+    step_pause: float = 0.0  # [s] ...with this pause after each (at contact once touching)
+    correction: float = 0.0  # [m] lateral size of the corrective motions between steps
+    offset_prob: float = 0.0  # fraction of episodes that first come in offset, then recover
+    offset_m: tuple[float, float] = (0.0, 0.0)  # range of that position offset [m]
+    offset_deg: tuple[float, float] = (0.0, 0.0)  # and of its angle [deg]
+    release_pause: float = RELEASE_PAUSE
+
+    def episode(self, rng: np.random.Generator) -> StyledEpisode:
+        """The style's choices for one episode (offset or not), drawn from `rng`."""
+        return StyledEpisode(self, rng, offset=bool(rng.random() < self.offset_prob))
+
+
+FLUENT = Style("fluent", align_speed=None, approach_speed=0.06, look_pause=0.5)
+DELIBERATE = Style(
+    "deliberate",
+    align_speed=0.008,
+    approach_speed=0.02,
+    hover=0.025,
+    look_pause=0.6,
+    steps_in=4,
+    step_pause=0.4,
+    correction=0.0012,
+    offset_prob=0.5,
+    offset_m=(0.004, 0.008),
+    offset_deg=(3.0, 6.0),
+    release_pause=0.6,
+)
+STYLES: dict[str, Style] = {s.name: s for s in (FLUENT, DELIBERATE)}
+
+
+def get_style(name: str) -> Style:
+    if name not in STYLES:
+        raise UnknownNameError("style", name, STYLES)
+    return STYLES[name]
+
+
+def _across(axis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A random unit vector perpendicular to `axis`."""
+    v = rng.normal(size=3)
+    v -= (v @ axis) * axis
+    return v / np.linalg.norm(v)
+
+
+class StyledEpisode:
+    """Applies a style to one episode's plan, segment by segment."""
+
+    def __init__(self, style: Style, rng: np.random.Generator, offset: bool) -> None:
+        self.style, self.rng, self.offset = style, rng, offset
+        self._offset_done = False
+
+    def apply(self, seg: Segment) -> Iterator[Segment]:
+        st = self.style
+        if seg.phase != "alignment" or seg.insertion is None:
+            if seg.name == "release":
+                seg = dataclasses.replace(seg, pause=st.release_pause)
+            yield seg
+            return
+        if seg.name == "approach":
+            yield from self._approach(seg)
+        else:
+            yield from self._push(seg)
+
+    def _approach(self, seg: Segment) -> Iterator[Segment]:
+        st, ins = self.style, seg.insertion
+        ((side, target),) = seg.targets.items()
+        if st.hover:
+            yield dataclasses.replace(
+                seg,
+                name="hover",
+                targets={side: shifted(target, -st.hover * ins.approach)},
+                speed=TRANSPORT_SPEED / 2,
+                pause=st.look_pause,
+            )
+        if self.offset and not self._offset_done:
+            self._offset_done = True
+            wrong = target.copy()
+            wrong[:3, 3] += self.rng.uniform(*st.offset_m) * _across(ins.approach, self.rng)
+            angle = np.deg2rad(self.rng.uniform(*st.offset_deg)) * self.rng.choice([-1.0, 1.0])
+            wrong[:3, :3] = Rotation.from_rotvec(angle * _across(ins.approach, self.rng)).as_matrix() @ target[:3, :3]
+            yield dataclasses.replace(
+                seg, name="approach offset", targets={side: wrong}, speed=st.approach_speed, pause=st.look_pause
+            )
+            yield dataclasses.replace(
+                seg, name="recover", targets={side: target}, speed=st.approach_speed / 2, pause=st.step_pause
+            )
+            return
+        yield dataclasses.replace(seg, speed=st.approach_speed, pause=st.look_pause)
+
+    def _push(self, seg: Segment) -> Iterator[Segment]:
+        """The push in `steps_in` steps; between them a small lateral correction that the
+        next step takes back (the object is tracked, so what it ends on is the plan's)."""
+        st, ins = self.style, seg.insertion
+        ((side, end),) = seg.targets.items()
+        speed = seg.speed if st.align_speed is None else min(seg.speed, st.align_speed)
+        if st.steps_in <= 1:
+            yield dataclasses.replace(seg, speed=speed, pause=st.step_pause)
+            return
+        start = seg.origin
+        for k in range(1, st.steps_in + 1):
+            way = end.copy()
+            way[:3, 3] = start[:3, 3] + k / st.steps_in * (end[:3, 3] - start[:3, 3])
+            if k < st.steps_in and st.correction:
+                size = min(st.correction, 0.5 * ins.clearance)  # never more than the fit allows
+                way[:3, 3] += self.rng.uniform(0.3, 1.0) * size * _across(ins.approach, self.rng)
+            yield dataclasses.replace(
+                seg, name=f"{seg.name} {k}/{st.steps_in}", targets={side: way}, speed=speed, pause=st.step_pause
+            )
