@@ -133,6 +133,7 @@ class StairBenchEnv(gym.Env):
         if settle:
             mujoco.mj_step(self.model, self.data, nstep=settle)
             self.data.time = 0.0
+            mujoco.mj_forward(self.model, self.data)
         evaluation = self.task.evaluate(self.data)
         return self._observation(), self._info(evaluation)
 
@@ -148,6 +149,9 @@ class StairBenchEnv(gym.Env):
         # Out-of-range targets are clipped to the actuators' ranges, as the hardware does.
         self.data.ctrl[self._act] = np.minimum(np.maximum(action, self.robot.ctrl_low), self.robot.ctrl_high)
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        # mj_step leaves positions and contacts from before its last integration: recompute
+        # them, so images, success and the task's tests all see the state that qpos holds.
+        mujoco.mj_forward(self.model, self.data)
         evaluation = self.task.evaluate(self.data)
         terminated = evaluation.success and self.terminate_on_success
         if self.render_mode == "human":

@@ -234,7 +234,7 @@ class CoinIntoSafe(Task):
         ins = self.insertion(data)
         achieved = plan.held_tcp(data, grip)
         goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
-        yield from plan.insert(data, ins, achieved, goal, above=0.005, speed=0.01, entry=INSERT_DEPTH)
+        yield from plan.insert(data, ins, achieved, goal, above=0.005, speed=0.02, entry=INSERT_DEPTH)
         yield from plan.release(data, "right", [0.0, 0.0, 0.02])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:

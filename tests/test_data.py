@@ -1,0 +1,224 @@
+"""Demo files: layout, interruption and resume, clear errors, the torch Dataset, stats, video."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from stair_bench.cli import main
+from stair_bench.data.dataset import DemoDataset
+from stair_bench.data.reader import DemoFile
+from stair_bench.data.stats import file_stats
+from stair_bench.data.store import SCHEMA, DatasetError, parts_dir
+from stair_bench.demos.generate import generate
+
+TASK = "stack_bowls"  # the quickest scripted demo (~1.5 s state-only)
+
+
+@pytest.fixture(scope="module")
+def state_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen")
+    return generate(TASK, "fluent", 2, seed=0, out=out, images=False, progress=False)
+
+
+@pytest.fixture(scope="module")
+def image_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen_img")
+    return generate(TASK, "deliberate", 1, seed=3, out=out, image_size=32, progress=False)
+
+
+def _demo_arrays(path) -> list[dict[str, np.ndarray]]:
+    with DemoFile(path) as f:
+        return [f.demo(i) for i in range(len(f))]
+
+
+def test_file_layout_is_robomimic_like(image_file):
+    with h5py.File(image_file, "r") as f:
+        assert f.attrs["schema"] == SCHEMA and f.attrs["task"] == TASK and f.attrs["style"] == "deliberate"
+        assert json.loads(f.attrs["config"])["image_size"] == 32
+        assert "mujoco" in json.loads(f.attrs["versions"])
+        assert int(f.attrs["attempts"]) >= 1
+        g = f["data/demo_0"]
+        n = int(g.attrs["num_samples"])
+        assert g.attrs["seed"] == 3 and bool(g.attrs["success"])
+        for cam in ("primary", "left_wrist", "right_wrist"):
+            ds = g[f"obs/{cam}"]
+            assert ds.shape == (n, 32, 32, 3) and ds.dtype == np.uint8
+            assert ds.chunks == (1, 32, 32, 3) and ds.compression == "gzip"
+        assert g["obs/qpos"].shape == (n, 14) and g["actions"].shape == (n, 14)
+        assert g["phase"].shape == (n,) and set(np.unique(g["phase"][()])) <= {0, 1}
+        assert g["pose_error"].shape == (n, 4) and g["key_moment"].shape == (n,)
+        assert g["key_conditions"].shape[0] == n and g["states"].shape[0] == n
+    assert not parts_dir(image_file).exists()  # a finished run leaves one self-contained file
+
+
+def test_generate_resumes_after_kill_9_with_the_same_content(tmp_path, state_file):
+    """kill -9 in the middle leaves a valid file with the finished demos; the rerun completes
+    it, and the result equals an uninterrupted run's (which also used another worker count)."""
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "stair_bench.cli", "generate", "--task", TASK, "--style", "fluent"]
+    cmd += ["--episodes", "2", "--out", str(out), "--no-images"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = parts_dir(out / TASK / "fluent.h5") / "demo_0.h5"
+    deadline = time.time() + 120
+    while not first.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    time.sleep(0.3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    path = out / TASK / "fluent.h5"
+    with DemoFile(path) as f:  # valid, with every finished demo
+        assert 1 <= len(f) <= 2
+        kept = f.demo(0)
+    assert main(cmd[3:]) == 0
+    resumed = _demo_arrays(path)
+    clean = _demo_arrays(state_file)
+    assert len(resumed) == len(clean) == 2
+    for a, b in zip(resumed, clean, strict=True):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert np.array_equal(a[key], b[key]), key
+    assert np.array_equal(kept["states"], resumed[0]["states"])
+    assert not parts_dir(path).exists()
+
+
+def test_generate_asked_for_more_extends_a_finished_file(tmp_path, state_file):
+    out = tmp_path / "grow"
+    generate(TASK, "fluent", 1, out=out, images=False, progress=False)
+    path = generate(TASK, "fluent", 2, out=out, images=False, progress=False)
+    grown, clean = _demo_arrays(path), _demo_arrays(state_file)
+    assert np.array_equal(grown[1]["actions"], clean[1]["actions"])
+    with DemoFile(path) as f:
+        assert len(f) == 2 and f.attrs["episodes"] == 2
+
+
+def test_resuming_with_another_configuration_is_refused(tmp_path):
+    out = tmp_path / "cfg"
+    generate(TASK, "fluent", 1, out=out, images=False, progress=False)
+    with pytest.raises(DatasetError, match="generated with config"):
+        generate(TASK, "fluent", 2, seed=5, out=out, images=False, progress=False)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"not an hdf5 file at all" * 10, "not a readable HDF5 file"),
+        (b"", "not a readable HDF5 file"),
+    ],
+)
+def test_a_damaged_file_is_rejected_with_a_clear_message(tmp_path, content, message):
+    path = tmp_path / "bad.h5"
+    path.write_bytes(content)
+    with pytest.raises(DatasetError, match=message):
+        DemoFile(path)
+
+
+def test_a_truncated_file_is_rejected(tmp_path, state_file):
+    path = tmp_path / "cut.h5"
+    path.write_bytes(state_file.read_bytes()[: state_file.stat().st_size // 2])
+    with pytest.raises(DatasetError, match=r"damaged|not a readable"):
+        DemoFile(path)
+
+
+def test_foreign_and_other_schema_files_are_rejected(tmp_path):
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["data/demo_0/actions"] = np.zeros((3, 7))
+    with pytest.raises(DatasetError, match="not a stair-bench demo file"):
+        DemoFile(foreign)
+    old = tmp_path / "old.h5"
+    with h5py.File(old, "w") as f:
+        f.attrs["schema"] = "stair-bench-demos/0"
+        f.create_group("data")
+    with pytest.raises(DatasetError, match="regenerate"):
+        DemoFile(old)
+
+
+def test_cli_reports_bad_files_in_one_line(tmp_path, capsys):
+    path = tmp_path / "bad.h5"
+    path.write_bytes(b"garbage")
+    assert main(["stats", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "not a readable HDF5 file" in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--task", "stack_bowl", "--style", "fluent"], "Unknown task 'stack_bowl'. Did you mean 'stack_bowls'?"),
+        (["--task", "stack_bowls", "--style", "fast"], "Unknown style 'fast'"),
+    ],
+)
+def test_generate_with_unknown_names_fails_in_one_line(argv, message, capsys, tmp_path):
+    assert main(["generate", *argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err
+    assert not any(tmp_path.iterdir())  # nothing half-written
+
+
+def test_dataset_serves_chunks_clips_and_weights(image_file):
+    ds = DemoDataset(image_file, horizon=8, clip_offsets=(-6, -3, 0))
+    with DemoFile(image_file) as f:
+        d = f.demo(0)
+    n = len(d["actions"])
+    assert len(ds) == n
+    s = ds[5]
+    assert s["images"].shape == (3, 32, 32, 3) and s["clip"].shape == (3, 3, 32, 32, 3)
+    assert np.array_equal(s["images"][0].numpy(), d["obs/primary"][5])
+    assert np.array_equal(s["clip"][0, 0].numpy(), d["obs/primary"][0])  # 5 - 6 clamps to 0
+    assert np.array_equal(s["actions"].numpy(), d["actions"][5:13]) and s["action_mask"].all()
+    last = ds[n - 2]  # the chunk runs off the end: padded with the last action, masked
+    assert last["action_mask"].tolist() == [True, True] + [False] * 6
+    assert np.array_equal(last["actions"][-1].numpy(), d["actions"][-1])
+    phases = np.array([int(ds[t]["phase"]) for t in range(n)])
+    assert np.array_equal(phases, d["phase"])
+    weights = np.array([float(ds[t]["key_weight"]) for t in range(n)])
+    for t in np.flatnonzero(d["key_moment"]):
+        assert weights[max(0, t - 3) : t + 4].min() == 1.0
+    assert 0 < weights.mean() < 1
+    mem = DemoDataset(image_file, horizon=8, clip_offsets=(-6, -3, 0), in_memory=True)
+    assert all(np.array_equal(mem[7][k], ds[7][k]) for k in s)
+
+
+def test_dataset_rejects_a_missing_camera(image_file):
+    from stair_bench.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="no camera"):
+        DemoDataset(image_file, cameras=("top",))
+
+
+def test_stats_json_and_plot(state_file, image_file, tmp_path, capsys):
+    plot = tmp_path / "fig4.png"
+    assert main(["stats", str(state_file), str(image_file), "--json", "--plot", str(plot), "--resample", "0.5,2"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["style"] for r in rows] == ["fluent", "deliberate"]
+    for r in rows:
+        for key in ("alpha", "frames_transport", "frames_alignment", "success_rate", "attempts", "episodes"):
+            assert key in r
+        assert 0 < r["alpha"] < 1 and r["dx_std"] > 0 and r["dz_std"] > 0
+        assert r["resample"]["effective_alignment"] == pytest.approx(r["frames_alignment"] * 2)
+    direct = file_stats(state_file)
+    assert direct["episodes"] == 2 and direct["success_rate"] <= 1.0
+    assert plot.stat().st_size > 10_000
+
+
+def test_video_of_a_recorded_demo(image_file, tmp_path):
+    out = tmp_path / "demo.mp4"
+    assert main(["video", str(image_file), "--demo", "0", str(out)]) == 0
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(out, memtest=False)
+    with DemoFile(image_file) as f:
+        n = f.info(0)["num_samples"]
+    assert len(frames) == n
+    assert frames[0].shape[1] > 3 * frames[0].shape[0] * 0.9  # three views side by side
+    assert main(["video", str(image_file), "--demo", "5", str(tmp_path / "x.mp4")]) == 2

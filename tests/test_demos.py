@@ -1,0 +1,99 @@
+"""Scripted demonstrators: both styles solve every task, differ as the paper's do, and replay."""
+
+from __future__ import annotations
+
+import functools
+
+import mujoco
+import numpy as np
+import pytest
+
+from stair_bench.demos.demonstrator import STATE_SPEC, demo_env, record, replay_states
+from stair_bench.demos.styles import get_style
+from tests.task_helpers import PAPER_TASKS
+
+FAST = ["stack_bowls", "stack_lego"]  # quickest scripted demos; the others run with -m slow
+
+
+@functools.cache
+def demo(task: str, style: str, seed: int):
+    return record(task, get_style(style), seed, images=False)
+
+
+def _params(slow_seeds=(1,)):
+    out = []
+    for task in PAPER_TASKS:
+        marks = () if task in FAST else (pytest.mark.slow,)
+        out.append(pytest.param(task, 0, marks=marks, id=f"{task}-0"))
+        out += [pytest.param(task, s, marks=(pytest.mark.slow,), id=f"{task}-{s}") for s in slow_seeds]
+    return out
+
+
+@pytest.mark.parametrize("style", ["fluent", "deliberate"])
+@pytest.mark.parametrize(("task", "seed"), _params())
+def test_both_styles_solve_the_task(task, seed, style):
+    d = demo(task, style, seed)
+    assert d.success, f"{task} {style} seed {seed} failed after {d.length} steps"
+    env = demo_env(task, False, 128)
+    assert env.task.evaluate(env.data).success  # the env's own verdict on the final state
+    n = d.length
+    assert d.frames["actions"].shape == (n, 14) and d.frames["states"].shape[0] == n
+    assert d.frames["phase"].shape == (n,) and d.frames["pose_error"].shape == (n, 4)
+    assert d.frames["key_conditions"].shape == (n, len(d.key_names))
+
+
+@pytest.mark.parametrize(("task", "seed"), _params(slow_seeds=()))
+def test_deliberate_spends_more_of_the_trajectory_aligning(task, seed):
+    fluent, deliberate = demo(task, "fluent", seed), demo(task, "deliberate", seed)
+    a_f, a_d = fluent.frames["phase"].mean(), deliberate.frames["phase"].mean()
+    assert a_f < a_d
+    assert deliberate.frames["phase"].sum() > 2 * fluent.frames["phase"].sum()
+
+
+def test_phase_label_is_the_tasks_test_on_the_recorded_state():
+    d = demo("stack_bowls", "deliberate", 0)
+    env = demo_env("stack_bowls", False, 128)
+    assert 0 < d.frames["phase"].sum() < d.length
+    for t in np.linspace(0, d.length - 1, 25).astype(int):
+        mujoco.mj_setState(env.model, env.data, d.frames["states"][t], STATE_SPEC)
+        mujoco.mj_forward(env.model, env.data)
+        assert bool(d.frames["phase"][t]) == env.task.in_alignment(env.data)
+        assert np.allclose(d.frames["pose_error"][t], env.task.pose_error(env.data))
+    # key moments are the frames where a key condition flips
+    keys = d.frames["key_conditions"]
+    flips = np.flatnonzero((keys[1:] != keys[:-1]).any(axis=1)) + 1
+    assert np.array_equal(np.flatnonzero(d.frames["key_moment"]), flips)
+    assert len(flips) >= 2  # at least grasped, then placed
+
+
+def test_replaying_the_actions_reproduces_the_states_bit_exactly():
+    """Nothing but the recorded actions moved anything: no state was set mid-episode."""
+    d = demo("stack_lego", "deliberate", 0)
+    states = replay_states("stack_lego", d.seed, d.frames["actions"])
+    assert np.array_equal(states, d.frames["states"])
+
+
+def test_a_demo_is_a_function_of_task_style_and_seed():
+    a = record("stack_bowls", get_style("fluent"), 0, images=False)
+    b = demo("stack_bowls", "fluent", 0)
+    assert np.array_equal(a.frames["actions"], b.frames["actions"])
+    assert demo("stack_bowls", "fluent", 0).length != 0
+
+
+def test_deliberate_offset_episodes_come_in_off_target_then_recover():
+    offsets = [get_style("deliberate").episode(np.random.default_rng([s, 7])).offset for s in range(40)]
+    assert 10 < sum(offsets) < 30  # offset_prob 0.5
+    seed = offsets.index(True)
+    d = demo("stack_lego", "deliberate", seed)
+    assert d.offset and d.success
+    err = d.frames["pose_error"][d.frames["phase"].astype(bool)]
+    lateral = np.hypot(err[:, 0], err[:, 1])
+    assert lateral.max() > 0.003  # came in a few mm off
+    assert lateral[-1] < 0.0025  # and seated it
+
+
+def test_unknown_style_is_a_clear_error():
+    from stair_bench.errors import UnknownNameError
+
+    with pytest.raises(UnknownNameError, match="Valid styles: deliberate, fluent"):
+        get_style("fluid")
