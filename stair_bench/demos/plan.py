@@ -10,7 +10,7 @@ in; a style (`styles.py`) rewrites the alignment segments of any plan.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Literal
 
 import numpy as np
@@ -116,27 +116,36 @@ def insert(
     data,
     ins: Insertion,
     achieved: np.ndarray,
-    goal: np.ndarray | None = None,
+    goal: np.ndarray | Callable[[], np.ndarray] | None = None,
     above: float = 0.03,
     speed: float = ALIGN_SPEED,
     entry: float | None = None,
 ) -> Iterator[Segment]:
     """Carry the held object over its goal, then the alignment: the final approach along
-    `ins.approach` to the goal plus overshoot, tracking the object. `achieved` is the grasp
-    (TCP in object); the carry ends `above` [m] over the start of the approach; `speed` is
-    the push's (a fluent expert's: tight fits need slower). `entry` [m] is how far from the
-    goal the object first meets the target: the approach may come that close (plus a margin)
-    before the push. Where the object stops short of
-    the goal (it slipped in the grip on entry), the push goes on by what is missing."""
+    `ins.approach` to the goal plus overshoot, tracking the object.
+
+    `achieved` is the grasp (TCP in object). `goal` is the held object's goal pose, or a
+    function that returns it from the scene as it is (a target that another arm holds moves):
+    it is read again before every alignment segment. The carry ends `above` [m] over the
+    start of the approach. `speed` is the push's (a fluent expert's: tight fits need slower).
+    `entry` [m] is how far from the goal the object first meets the target: the approach may
+    come that close (plus a margin) before the push. Where the object stops short of the goal
+    (it slipped in the grip on entry), the push goes on by what is missing.
+    """
     side = ins.grip.side
-    goal = ins.goal if goal is None else goal
+    target = goal if callable(goal) else (lambda: ins.goal if goal is None else goal)
     held = dataclasses.replace(ins.grip, tcp_in_object=achieved)
-    start = shifted(goal, -ins.start_distance * ins.approach) @ achieved
     before = ins.start_distance if entry is None else min(entry + ENTRY_MARGIN, ins.start_distance)
-    near = shifted(goal, -before * ins.approach) @ achieved
-    end = shifted(goal, ins.overshoot * ins.approach) @ achieved
-    yield Segment("carry", "transport", {side: shifted(start, [0, 0, above])})
+    g = target()
+    yield Segment(
+        "carry", "transport", {side: shifted(g, -ins.start_distance * ins.approach + [0, 0, above]) @ achieved}
+    )
+    g = target()
+    near = shifted(g, -before * ins.approach) @ achieved
     yield Segment("approach", "alignment", {side: near}, speed=ALIGN_SPEED, track=held, insertion=ins)
+    g = target()
+    near = shifted(g, -before * ins.approach) @ achieved
+    end = shifted(g, ins.overshoot * ins.approach) @ achieved
     yield Segment(
         "insert",
         "alignment",
@@ -150,7 +159,7 @@ def insert(
     )
     body = data.model.body(ins.grip.body).id
     for _ in range(PRESS_TRIES):
-        short = float((goal[:3, 3] - data.xpos[body]) @ ins.approach)
+        short = float((target()[:3, 3] - data.xpos[body]) @ ins.approach)
         if short < PRESS_SHORT:
             break
         end = shifted(end, short * ins.approach)

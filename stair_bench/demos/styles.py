@@ -44,7 +44,7 @@ class Style:
         return StyledEpisode(self, rng, offset=bool(rng.random() < self.offset_prob))
 
 
-FLUENT = Style("fluent", align_speed=None, approach_speed=0.12, look_pause=0.15)
+FLUENT = Style("fluent", align_speed=None, approach_speed=0.12, look_pause=0.25)
 DELIBERATE = Style(
     "deliberate",
     align_speed=0.008,

@@ -54,11 +54,11 @@ CAP_BORE, CAP_WALL, CAP_DEPTH, CAP_LEN = 0.0056, 0.0015, 0.035, 0.038
 CUP_R, CUP_FOOT, CUP_TOP = 0.007, 0.006, 0.036
 CUP_X, CUP_Y = (0.26, 0.32), (0.14, 0.20)
 CAP_X, CAP_Y = (0.28, 0.34), (-0.20, -0.14)
-MEET = np.array([0.32, 0.0, 0.03])  # where the left arm holds the pen's bottom end
+MEET = np.array([0.32, 0.0, 0.015])  # where the left arm holds the pen's bottom end
 OVERLAP = 0.015
 GOAL_OVERLAP = 0.025
 COAXIAL_TOL = np.deg2rad(5.0)
-PEN_GRASP = 0.065  # left TCP above the pen's bottom
+PEN_GRASP = 0.05  # left TCP above the pen's bottom
 CAP_GRASP = 0.026  # right TCP above the cap's mouth
 REST_SPEED = 0.01
 
@@ -224,7 +224,10 @@ class InsertPenCap(Task):
         yield from plan.pick(grip, tcp, lift=0.06)
         ins = self.insertion(data)
         achieved = plan.held_tcp(data, grip)
-        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
+
+        def goal() -> np.ndarray:  # the pen sways a little in the left hand: follow it
+            return plan.about_axis(self.insertion(data).goal, achieved, ins.grip.tcp_in_object, fold=0)
+
         yield from plan.insert(data, ins, achieved, goal, above=0.01, entry=GOAL_OVERLAP)
         yield from plan.release(data, "right", -0.04 * ins.approach)
 

@@ -350,7 +350,7 @@ class OpenLock(Task):
 
     def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
         """Left: grip the lock's body and hold it. Right: pick the key by its bow straight
-        down, thread the blade into the keyhole, push it home and turn it a quarter turn."""
+        down, thread the blade into the keyhole, push it home, turn it a quarter turn, let go."""
         support = self.lock_grip(data)
         yield from plan.grasp(support, body_pose(data, self._lock) @ support.tcp_in_object)
         key = body_pose(data, self._key)
@@ -364,12 +364,14 @@ class OpenLock(Task):
         ins = self.insertion(data)
         achieved = plan.held_tcp(data, grip)
         goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=2)
-        yield from plan.insert(data, ins, achieved, goal, above=0.0, speed=0.02, entry=BLADE_LEN)
+        yield from plan.insert(data, ins, achieved, goal, above=0.0, speed=0.03, entry=BLADE_LEN)
         turned = goal.copy()
         turned[:3, :3] = goal[:3, :3] @ yaw_matrix(np.pi / 2)
         turned[:3, 3] += goal[:3, 2] * -ins.overshoot
         held = dataclasses.replace(grip, tcp_in_object=achieved)
-        yield Segment("turn", "alignment", {"right": turned @ achieved}, speed=0.05, track=held, pause=0.5)
+        yield Segment("turn", "alignment", {"right": turned @ achieved}, speed=0.15, track=held, pause=0.3)
+        # Let go and lift the hand: its fingers stand over the shackle's path.
+        yield from plan.release(data, "right", [0.0, 0.0, 0.03])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
         hole = self._keyhole(data)
