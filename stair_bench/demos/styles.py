@@ -35,7 +35,7 @@ class Style:
     step_pause: float = 0.0  # [s] ...with this pause after each (at contact once touching)
     correction: float = 0.0  # [m] lateral size of the corrective motions between steps
     offset_prob: float = 0.0  # fraction of episodes that first come in offset, then recover
-    offset_m: tuple[float, float] = (0.0, 0.0)  # range of that position offset [m]
+    offset_m: tuple[float, float] = (0.0, 0.0)  # bounds of that offset [m] (1-2 capture ranges)
     offset_deg: tuple[float, float] = (0.0, 0.0)  # and of its angle [deg]
     release_pause: float = RELEASE_PAUSE
 
@@ -49,13 +49,13 @@ DELIBERATE = Style(
     "deliberate",
     align_speed=0.008,
     approach_speed=0.02,
-    hover=0.025,
-    look_pause=0.6,
+    hover=0.03,
+    look_pause=0.45,
     steps_in=4,
-    step_pause=0.4,
+    step_pause=0.3,
     correction=0.0012,
     offset_prob=0.5,
-    offset_m=(0.004, 0.008),
+    offset_m=(0.003, 0.012),
     offset_deg=(3.0, 6.0),
     release_pause=0.6,
 )
@@ -95,29 +95,51 @@ class StyledEpisode:
             yield from self._push(seg)
 
     def _approach(self, seg: Segment) -> Iterator[Segment]:
+        """Stop `hover` further out and look; come in slowly, with a corrective motion on the
+        way. An offset episode comes in off target (along the fit's tightest direction, by one
+        to two capture ranges, and turned), stops, backs off a little, moves over and comes in
+        again."""
         st, ins = self.style, seg.insertion
         ((side, target),) = seg.targets.items()
+        back = -ins.approach
         if st.hover:
             yield dataclasses.replace(
                 seg,
                 name="hover",
-                targets={side: shifted(target, -st.hover * ins.approach)},
+                targets={side: shifted(target, st.hover * back)},
                 speed=TRANSPORT_SPEED / 2,
                 pause=st.look_pause,
             )
+            if st.correction:  # a small correction halfway down
+                way = shifted(target, st.hover / 2 * back + 2 * st.correction * _across(ins.approach, self.rng))
+                yield dataclasses.replace(
+                    seg, name="correct", targets={side: way}, speed=st.approach_speed, pause=st.step_pause / 2
+                )
         if self.offset and not self._offset_done:
             self._offset_done = True
-            wrong = target.copy()
-            wrong[:3, 3] += self.rng.uniform(*st.offset_m) * _across(ins.approach, self.rng)
+            size = float(np.clip(self.rng.uniform(1.0, 2.0) * ins.clearance, *st.offset_m))
+            direction = self.rng.choice([-1.0, 1.0]) * np.asarray(ins.offset_dir, float)
+            wrong = shifted(target, size * direction)
             angle = np.deg2rad(self.rng.uniform(*st.offset_deg)) * self.rng.choice([-1.0, 1.0])
-            wrong[:3, :3] = Rotation.from_rotvec(angle * _across(ins.approach, self.rng)).as_matrix() @ target[:3, :3]
+            axis = ins.angle_axis if ins.angle_axis is not None else _across(ins.approach, self.rng)
+            wrong[:3, :3] = Rotation.from_rotvec(angle * np.asarray(axis)).as_matrix() @ target[:3, :3]
             yield dataclasses.replace(
                 seg, name="approach offset", targets={side: wrong}, speed=st.approach_speed, pause=st.look_pause
             )
             yield dataclasses.replace(
-                seg, name="recover", targets={side: target}, speed=st.approach_speed / 2, pause=st.step_pause
+                seg,
+                name="back off",
+                targets={side: shifted(wrong, st.hover / 3 * back)},
+                speed=st.approach_speed,
+                pause=st.step_pause / 2,
             )
-            return
+            yield dataclasses.replace(
+                seg,
+                name="recover",
+                targets={side: shifted(target, st.hover / 3 * back)},
+                speed=st.approach_speed / 2,
+                pause=st.step_pause / 2,
+            )
         yield dataclasses.replace(seg, speed=st.approach_speed, pause=st.look_pause)
 
     def _push(self, seg: Segment) -> Iterator[Segment]:

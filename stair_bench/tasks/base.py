@@ -261,6 +261,15 @@ def tilted_down(heading: float, yaw: float = 0.0, pitch: float = np.deg2rad(-30.
     return yaw_matrix(heading) @ ry @ down @ yaw_matrix(yaw)
 
 
+def axis_frame(z_axis: np.ndarray, x_hint=(1.0, 0.0, 0.0)) -> np.ndarray:
+    """3x3 frame with the given z axis and x as close to `x_hint` (world x) as it can be: the
+    frame of a round target, whose own yaw means nothing, so pose errors are comparable."""
+    z = np.asarray(z_axis, float) / np.linalg.norm(z_axis)
+    x = np.asarray(x_hint, float) - (np.asarray(x_hint, float) @ z) * z
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
 def yaw_matrix(a: float) -> np.ndarray:
     """3x3 rotation by `a` [rad] about z."""
     c, s = np.cos(a), np.sin(a)

@@ -40,6 +40,7 @@ from stair_bench.tasks.base import (
     Grip,
     Insertion,
     Task,
+    axis_frame,
     body_pose,
     heading_from_base,
     pose_matrix,
@@ -124,8 +125,9 @@ class InsertFlowers(Task):
         return data.xpos[self._vase] + data.xmat[self._vase].reshape(3, 3)[:, 2] * NECK_TOP
 
     def _bottom_error(self, data: mujoco.MjData) -> np.ndarray:
-        """Stem bottom relative to the neck's top centre, in the vase frame."""
-        return data.xmat[self._vase].reshape(3, 3).T @ (data.xpos[self._flower] - self._neck_top(data))
+        """Stem bottom relative to the neck's top centre, in the vase's axis frame (x towards world x)."""
+        frame = axis_frame(data.xmat[self._vase].reshape(3, 3)[:, 2])
+        return frame.T @ (data.xpos[self._flower] - self._neck_top(data))
 
     def _tilt(self, data: mujoco.MjData) -> float:
         a, b = data.xmat[self._vase].reshape(3, 3)[:, 2], data.xmat[self._flower].reshape(3, 3)[:, 2]

@@ -41,6 +41,7 @@ from stair_bench.tasks.base import (
     Grip,
     Insertion,
     Task,
+    axis_frame,
     body_pose,
     heading_from_base,
     pose_matrix,
@@ -121,10 +122,11 @@ class InsertPenCap(Task):
 
     # --- geometry of the goal -------------------------------------------------------------
     def _mouth_error(self, data: mujoco.MjData) -> np.ndarray:
-        """The cap's mouth centre relative to the pen's end, in the pen's frame (z along it)."""
-        rot_p = data.xmat[self._pen].reshape(3, 3)
-        tip = data.xpos[self._pen] + rot_p[:, 2] * PEN_LEN
-        return rot_p.T @ (data.xpos[self._cap] - tip)
+        """The cap's mouth centre relative to the pen's end, in the pen's axis frame (z along
+        it, x towards world x)."""
+        axis = data.xmat[self._pen].reshape(3, 3)[:, 2]
+        tip = data.xpos[self._pen] + axis * PEN_LEN
+        return axis_frame(axis).T @ (data.xpos[self._cap] - tip)
 
     def _axis_angle(self, data: mujoco.MjData) -> float:
         a, b = data.xmat[self._pen].reshape(3, 3)[:, 2], data.xmat[self._cap].reshape(3, 3)[:, 2]

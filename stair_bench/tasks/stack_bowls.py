@@ -38,6 +38,7 @@ from stair_bench.tasks.base import (
     Grip,
     Insertion,
     Task,
+    axis_frame,
     body_pose,
     heading_from_base,
     pose_matrix,
@@ -115,8 +116,9 @@ class StackBowls(Task):
         return data.xpos[self._large] + data.xmat[self._large].reshape(3, 3)[:, 2] * LARGE["wall"]
 
     def _offset(self, data: mujoco.MjData) -> np.ndarray:
-        """Small bowl position relative to its goal, in the large bowl's frame."""
-        return data.xmat[self._large].reshape(3, 3).T @ (data.xpos[self._small] - self._goal_pos(data))
+        """Small bowl position relative to its goal, in the large bowl's axis frame (x towards world x)."""
+        frame = axis_frame(data.xmat[self._large].reshape(3, 3)[:, 2])
+        return frame.T @ (data.xpos[self._small] - self._goal_pos(data))
 
     def _relative_tilt(self, data: mujoco.MjData) -> float:
         a, b = data.xmat[self._large].reshape(3, 3)[:, 2], data.xmat[self._small].reshape(3, 3)[:, 2]
