@@ -120,6 +120,7 @@ def insert(
     above: float = 0.03,
     speed: float = ALIGN_SPEED,
     entry: float | None = None,
+    settle: float = 0.0,
 ) -> Iterator[Segment]:
     """Carry the held object over its goal, then the alignment: the final approach along
     `ins.approach` to the goal plus overshoot, tracking the object.
@@ -130,7 +131,8 @@ def insert(
     start of the approach. `speed` is the push's (a fluent expert's: tight fits need slower).
     `entry` [m] is how far from the goal the object first meets the target: the approach may
     come that close (plus a margin) before the push. Where the object stops short of the goal
-    (it slipped in the grip on entry), the push goes on by what is missing.
+    (it slipped in the grip on entry), the push goes on by what is missing. `settle` [s]: the
+    least pause before the push, for the arm to line up on a tight fit.
     """
     side = ins.grip.side
     target = goal if callable(goal) else (lambda: ins.goal if goal is None else goal)
@@ -142,7 +144,7 @@ def insert(
     )
     g = target()
     near = shifted(g, -before * ins.approach) @ achieved
-    yield Segment("approach", "alignment", {side: near}, speed=ALIGN_SPEED, track=held, insertion=ins)
+    yield Segment("approach", "alignment", {side: near}, speed=ALIGN_SPEED, pause=settle, track=held, insertion=ins)
     g = target()
     near = shifted(g, -before * ins.approach) @ achieved
     end = shifted(g, ins.overshoot * ins.approach) @ achieved
@@ -166,7 +168,7 @@ def insert(
         yield Segment("press", "alignment", {side: end}, speed=speed, track=held, axis=ins.approach, smooth=False)
 
 
-def release(data, side: str, back_off, speed: float = 0.05) -> Iterator[Segment]:
+def release(data, side: str, back_off, speed: float = 0.08) -> Iterator[Segment]:
     """Open the fingers, wait, and move the TCP back by `back_off` (world) from where it is."""
     yield Segment("release", "alignment", {}, gripper={side: OPEN}, pause=RELEASE_PAUSE)
     yield Segment("back off", "transport", {side: shifted(tcp_pose(data, side), back_off)}, speed=speed)

@@ -13,8 +13,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from stair_bench.demos.ik import DualArmIK
-from stair_bench.robot import ARM_SIDES, GRIPPER_INDEX, arm_joints, with_arm_joints
-from stair_bench.tasks.base import Grip, body_pose, matrix_quat
+from stair_bench.robot import ARM_JOINT_INDEX, ARM_SIDES, GRIPPER_INDEX, arm_joints, with_arm_joints
+from stair_bench.tasks.base import CONTROL_HZ, Grip, body_pose, matrix_quat
 
 SIDE_INDEX = {side: i for i, side in enumerate(ARM_SIDES)}
 
@@ -42,9 +42,9 @@ class TcpServo:
 
     gain = 0.12  # fraction of the measured error added to the correction per control step
     #: [m per control step] the correction integrates only while the commanded TCP moves slower
-    #: than this (2 cm/s): in fast moves the error is the servos' dynamic lag, which ends with
+    #: than this (5 cm/s): in fast moves the error is the servos' dynamic lag, which ends with
     #: the move, and integrating it would wind the correction up into an overshoot.
-    integrate_below = 0.02 / 30
+    integrate_below = 0.05 / 30
     max_correction = (0.008, np.deg2rad(4.0))  # (m, rad)
 
     def __init__(self, env) -> None:
@@ -54,6 +54,12 @@ class TcpServo:
         self.ik.set_joints(arm_joints(self.action))
         self.commanded = {side: self._pose(*self.ik.tcp_pose(side)) for side in ARM_SIDES}
         self._reset_correction()
+        # Velocity feedforward: a position servo kp (q* - q) - kv qdot tracks a ramp kv / kp
+        # seconds behind, so each joint target is led by that much of its IK velocity.
+        model = env.unwrapped.model
+        act = env.unwrapped.robot.actuator_ids[ARM_JOINT_INDEX]
+        self.lead = -model.actuator_biasprm[act, 2] / model.actuator_gainprm[act, 0]
+        self._joints = self.ik.joints.copy()
         #: Called as on_step(action, env.step's result) after every control step (recording).
         self.on_step = None
 
@@ -118,6 +124,7 @@ class TcpServo:
         self.action = self.env.unwrapped.data.ctrl[self.env.unwrapped.robot.actuator_ids].copy()
         self.ik.set_joints(arm_joints(self.action))
         self.commanded = {side: self._pose(*self.ik.tcp_pose(side)) for side in ARM_SIDES}
+        self._joints = self.ik.joints.copy()
         self._reset_correction()
 
     def solve(self, targets: dict[str, np.ndarray], iters: int = 200) -> np.ndarray:
@@ -160,7 +167,9 @@ class TcpServo:
                 self._set_ik_target(side, self.commanded[side], correct)
             for _ in range(3):
                 joints = self.ik.step()
-            self.action = with_arm_joints(self.action, joints)
+            led = joints + self.lead * (joints - self._joints) * CONTROL_HZ
+            self._joints = joints.copy()
+            self.action = with_arm_joints(self.action, led)
             action = self.action.astype(np.float32)
             result = self.env.step(action)
             if self.on_step is not None:
@@ -192,5 +201,6 @@ class TcpServo:
         data.qvel[:] = 0
         mujoco.mj_forward(env.model, data)
         self.ik.set_joints(arm_joints(self.action))
+        self._joints = self.ik.joints.copy()
         self.commanded[grip.side] = self._pose(*self.ik.tcp_pose(grip.side))
         self.correction[grip.side] = (np.zeros(3), np.zeros(3))

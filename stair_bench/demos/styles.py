@@ -3,10 +3,11 @@
 Both styles keep the plan's transport segments as they are. They differ in the alignment:
 
 * fluent: an efficient expert. The final approach runs at transport pace and the insertion
-  is one direct push at `align_speed`.
+  is one direct push at the plan's speed.
 * deliberate: stops above the target and looks, comes in slowly in small corrective steps,
-  pauses at contact; in a fraction of episodes (`offset_prob`) it first comes in with a mild
-  offset in position and angle, sees it, and recovers.
+  pauses at contact, and pushes or turns at `align_scale` of the plan's speed; in a fraction
+  of episodes (`offset_prob`) it first comes in with a mild offset in position and angle,
+  sees it, and recovers.
 
 A style never changes where a plan ends up, only how it gets there, so success stays with
 the plan and the alignment fraction is what the style changes.
@@ -27,7 +28,7 @@ from stair_bench.errors import UnknownNameError
 @dataclasses.dataclass(frozen=True)
 class Style:
     name: str
-    align_speed: float | None  # [m/s] of the insertion push at most (None: the plan's)
+    align_scale: float  # the insertion push runs at this fraction of the plan's speed
     approach_speed: float  # [m/s] of the final approach to the insertion start
     hover: float = 0.0  # [m] the approach first stops this far further out, and looks
     look_pause: float = 0.0  # [s] paused there
@@ -44,10 +45,10 @@ class Style:
         return StyledEpisode(self, rng, offset=bool(rng.random() < self.offset_prob))
 
 
-FLUENT = Style("fluent", align_speed=None, approach_speed=0.12, look_pause=0.25)
+FLUENT = Style("fluent", align_scale=1.0, approach_speed=0.2, look_pause=0.15, release_pause=0.15)
 DELIBERATE = Style(
     "deliberate",
-    align_speed=0.008,
+    align_scale=0.25,
     approach_speed=0.02,
     hover=0.03,
     look_pause=0.45,
@@ -55,7 +56,7 @@ DELIBERATE = Style(
     step_pause=0.3,
     correction=0.0012,
     offset_prob=0.5,
-    offset_m=(0.003, 0.012),
+    offset_m=(0.004, 0.012),
     offset_deg=(3.0, 6.0),
     release_pause=0.6,
 )
@@ -84,10 +85,14 @@ class StyledEpisode:
 
     def apply(self, seg: Segment) -> Iterator[Segment]:
         st = self.style
-        if seg.phase != "alignment" or seg.insertion is None:
-            if seg.name == "release":
-                seg = dataclasses.replace(seg, pause=st.release_pause)
+        if seg.phase != "alignment":
             yield seg
+            return
+        if seg.insertion is None:  # a release, a turn of the key: slower, and a look after
+            if seg.name == "release":
+                yield dataclasses.replace(seg, pause=st.release_pause)
+            else:
+                yield dataclasses.replace(seg, speed=seg.speed * st.align_scale, pause=seg.pause + st.step_pause)
             return
         if seg.name == "approach":
             yield from self._approach(seg)
@@ -140,14 +145,14 @@ class StyledEpisode:
                 speed=st.approach_speed / 2,
                 pause=st.step_pause / 2,
             )
-        yield dataclasses.replace(seg, speed=st.approach_speed, pause=st.look_pause)
+        yield dataclasses.replace(seg, speed=st.approach_speed, pause=max(st.look_pause, seg.pause))
 
     def _push(self, seg: Segment) -> Iterator[Segment]:
         """The push in `steps_in` steps; between them a small lateral correction that the
         next step takes back (the object is tracked, so what it ends on is the plan's)."""
         st, ins = self.style, seg.insertion
         ((side, end),) = seg.targets.items()
-        speed = seg.speed if st.align_speed is None else min(seg.speed, st.align_speed)
+        speed = seg.speed * st.align_scale
         if st.steps_in <= 1:
             yield dataclasses.replace(seg, speed=speed, pause=st.step_pause)
             return

@@ -23,7 +23,7 @@ Success
     and the right gripper has let go. A coin on the lid or stuck in the slot is not a success.
 Alignment phase
     The coin's lowest point is within 20 mm (horizontally) of the slot's centre and less than
-    30 mm above the lid, or the coin touches the safe.
+    15 mm above the lid, or the coin touches the safe.
 """
 
 from __future__ import annotations
@@ -190,7 +190,7 @@ class CoinIntoSafe(Task):
         if self._safe in self._contacts.touching(data):
             return True
         x, y, z = self._coin_in_slot_frame(data)
-        return bool(np.hypot(x, y) < 0.02 and z - COIN_R < 0.03)
+        return bool(np.hypot(x, y) < 0.02 and z - COIN_R < 0.015)
 
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         x, y, z = self._coin_in_slot_frame(data)
@@ -234,7 +234,7 @@ class CoinIntoSafe(Task):
         ins = self.insertion(data)
         achieved = plan.held_tcp(data, grip)
         goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
-        yield from plan.insert(data, ins, achieved, goal, above=0.005, speed=0.02, entry=INSERT_DEPTH)
+        yield from plan.insert(data, ins, achieved, goal, above=0.005, speed=0.025, entry=INSERT_DEPTH, settle=0.3)
         yield from plan.release(data, "right", [0.0, 0.0, 0.02])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:

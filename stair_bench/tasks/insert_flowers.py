@@ -204,7 +204,7 @@ class InsertFlowers(Task):
         ins = self.insertion(data)
         achieved = plan.held_tcp(data, grip)
         goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
-        yield from plan.insert(data, ins, achieved, goal, speed=0.08, entry=GOAL_DEPTH)
+        yield from plan.insert(data, ins, achieved, goal, speed=0.1, entry=GOAL_DEPTH)
         yield from plan.release(data, "right", [0.0, 0.0, 0.04])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:

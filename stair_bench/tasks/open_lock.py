@@ -27,7 +27,7 @@ Randomisation
 Success
     The shackle has risen >= 8 mm out of the body (only the mechanism can let it).
 Alignment phase
-    The blade's tip is within 20 mm (horizontally) of the keyhole and less than 30 mm above
+    The blade's tip is within 20 mm (horizontally) of the keyhole and less than 20 mm above
     it, or the key is inside the lock (touching its mechanism).
 """
 
@@ -305,7 +305,7 @@ class OpenLock(Task):
         if self._key_contacts.touching(data) & (self._mechanism | {self._lock}):
             return True
         d = self._tip_error(data)
-        return bool(np.hypot(d[0], d[1]) < 0.02 and d[2] < 0.03)
+        return bool(np.hypot(d[0], d[1]) < 0.02 and d[2] < 0.02)
 
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         return np.array([*self._tip_error(data), self._key_angle(data)])
@@ -364,12 +364,12 @@ class OpenLock(Task):
         ins = self.insertion(data)
         achieved = plan.held_tcp(data, grip)
         goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=2)
-        yield from plan.insert(data, ins, achieved, goal, above=0.0, speed=0.03, entry=BLADE_LEN)
+        yield from plan.insert(data, ins, achieved, goal, above=0.0, speed=0.05, entry=BLADE_LEN, settle=0.3)
         turned = goal.copy()
         turned[:3, :3] = goal[:3, :3] @ yaw_matrix(np.pi / 2)
         turned[:3, 3] += goal[:3, 2] * -ins.overshoot
         held = dataclasses.replace(grip, tcp_in_object=achieved)
-        yield Segment("turn", "alignment", {"right": turned @ achieved}, speed=0.15, track=held, pause=0.3)
+        yield Segment("turn", "alignment", {"right": turned @ achieved}, speed=0.25, track=held)
         # Let go and lift the hand: its fingers stand over the shackle's path.
         yield from plan.release(data, "right", [0.0, 0.0, 0.03])
 
