@@ -117,7 +117,34 @@ def _rgb_stepper(task: str, image_size: int, render_quality: str) -> Callable[[]
     return lambda: env.step(hold)
 
 
-TARGETS = {"env_overhead_ratio": 0.9, "render_ratio": 0.3, "ik_solves_per_s": 1000.0}
+def bench_generation(
+    task: str = "stack_bowls", style: str = "fluent", image_size: int = 128, episodes: int = 4, workers: int = 2
+) -> dict[str, object]:
+    """Demo generation with images (3 cameras): frames/s against the env's own rendered step
+    rate, and the speed-up of `workers` processes over one (same demos, same content)."""
+    import tempfile
+    import time
+
+    from stair_bench.data.reader import DemoFile
+    from stair_bench.demos.generate import generate
+
+    results: dict[str, object] = {"gen_task": task, "gen_style": style, "gen_episodes": episodes}
+    results["rgb_env_step_per_s"] = _rate(_rgb_stepper(task, image_size, "fast"), 2.0)
+    for w in sorted({1, workers}):
+        with tempfile.TemporaryDirectory() as out:
+            start = time.perf_counter()
+            path = generate(task, style, episodes, out=out, workers=w, image_size=image_size, progress=False)
+            elapsed = time.perf_counter() - start
+            with DemoFile(path) as f:
+                frames = sum(f.info(i)["num_samples"] for i in range(len(f)))
+        results[f"gen_frames_per_s_w{w}"] = frames / elapsed
+    results["gen_ratio"] = results["gen_frames_per_s_w1"] / results["rgb_env_step_per_s"]
+    if workers > 1:
+        results[f"gen_speedup_w{workers}"] = results[f"gen_frames_per_s_w{workers}"] / results["gen_frames_per_s_w1"]
+    return results
+
+
+TARGETS = {"env_overhead_ratio": 0.9, "render_ratio": 0.3, "ik_solves_per_s": 1000.0, "gen_ratio": 0.7}
 
 
 def format_bench(results: dict[str, object]) -> str:

@@ -134,7 +134,15 @@ def cmd_view(args: argparse.Namespace) -> None:
 def cmd_bench(args: argparse.Namespace) -> None:
     from stair_bench.bench import format_bench, run_bench
 
-    results = run_bench(task=args.task, image_size=args.image_size, seconds=args.seconds, render_quality=args.quality)
+    if args.generation:
+        from stair_bench.bench import bench_generation
+
+        task = "stack_bowls" if args.task == "lift_block" else args.task
+        results = bench_generation(task=task, image_size=args.image_size, workers=args.workers)
+    else:
+        results = run_bench(
+            task=args.task, image_size=args.image_size, seconds=args.seconds, render_quality=args.quality
+        )
     print(json.dumps(results, indent=2) if args.json else format_bench(results))
 
 
@@ -189,6 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
     p.add_argument("--quality", choices=("fast", "full"), default="fast", help="render meshes to measure")
+    p.add_argument("--generation", action="store_true", help="measure demo generation (a paper task) instead")
+    p.add_argument("--workers", type=int, default=2, help="with --generation: processes to compare with one")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -74,3 +74,28 @@ def test_ik_errors_are_clear(ik):
         ik.set_target("middle", np.zeros(3), np.eye(3))
     with pytest.raises(ShapeError, match=r"expected \(12,\)"):
         ik.set_joints(np.zeros(7))
+
+
+def test_ik_keeps_the_arms_apart():
+    """Both TCPs sent to the same point between the arms: the IK stops short, the arms clear."""
+    import mujoco
+
+    from stair_bench.robot import ARM_SIDES
+
+    ik = DualArmIK()
+    ik.set_joints(arm_joints(np.tile(home_ctrl(), 2)))
+    down = np.array([[-1.0, 0, 0], [0, 1.0, 0], [0, 0, -1.0]])
+    for side in ARM_SIDES:
+        ik.set_target(side, np.array([0.3, 0.0, 0.15]), down)
+    for _ in range(300):
+        ik.step()
+    model, data = ik.model, ik.configuration.data
+    mujoco.mj_forward(model, data)
+    gap = min(
+        mujoco.mj_geomDistance(model, data, a, b, 0.05, None)
+        for a in ik.arm_geoms("left")
+        for b in ik.arm_geoms("right")
+    )
+    assert gap > 0.005
+    pos, _ = ik.errors()
+    assert max(pos.values()) > 0.01  # it did not reach both: they cannot both be there

@@ -28,7 +28,8 @@ class IKResult:
 
 
 class DualArmIK:
-    """mink IK over both arms: a FrameTask per TCP, a PostureTask, joint limits.
+    """mink IK over both arms: a FrameTask per TCP, a PostureTask, joint limits, and a
+    collision-avoidance limit between the two arms (they share the workspace between them).
 
     `solve` iterates differential IK steps from a starting posture until both TCPs are
     within tolerance; `step` takes one step (what a closed-loop demonstrator calls at 30 Hz).
@@ -40,7 +41,10 @@ class DualArmIK:
         orientation_cost: float = 0.5,
         posture_cost: float = 1e-3,
         damping: float = 1e-4,
+        arm_clearance: float | None = 0.01,
     ) -> None:
+        """`arm_clearance` [m]: the least distance kept between the arms' collision geoms
+        (None: no collision limit)."""
         self.model = build_platform_spec(render_quality="fast").compile()
         self.configuration = mink.Configuration(self.model)
         self.frame_tasks = {
@@ -48,12 +52,28 @@ class DualArmIK:
             for side in ARM_SIDES
         }
         self.posture_task = mink.PostureTask(self.model, cost=posture_cost)
-        self.limits = [mink.ConfigurationLimit(self.model)]
+        self.limits: list = [mink.ConfigurationLimit(self.model)]
+        if arm_clearance is not None:
+            pair = (self.arm_geoms("left"), self.arm_geoms("right"))
+            self.limits.append(
+                mink.CollisionAvoidanceLimit(
+                    self.model,
+                    [pair],
+                    minimum_distance_from_collisions=arm_clearance,
+                    collision_detection_distance=arm_clearance + 0.04,
+                )
+            )
         self.damping = damping
         names = [f"{side}/{j}" for side in ARM_SIDES for j in ARM_JOINTS]
         self._arm_qpos = np.array([self.model.jnt_qposadr[self.model.joint(n).id] for n in names])
         self.lower = self.model.jnt_range[[self.model.joint(n).id for n in names], 0].copy()
         self.upper = self.model.jnt_range[[self.model.joint(n).id for n in names], 1].copy()
+
+    def arm_geoms(self, side: str) -> list[int]:
+        """The collision geoms of one arm (its base's subtree)."""
+        m = self.model
+        ids = mink.get_subtree_geom_ids(m, m.body(f"{side}/base_link").id)
+        return [g for g in ids if m.geom_contype[g] or m.geom_conaffinity[g]]
 
     def set_joints(self, joints: np.ndarray, posture: np.ndarray | None = None) -> None:
         """Start from these 12 arm joint angles; `posture` (12,) is the posture task's target."""

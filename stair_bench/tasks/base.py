@@ -79,7 +79,9 @@ class Task(abc.ABC):
     level: ClassVar[Level]
     arms: ClassVar[tuple[str, ...]]  # the arms that act, e.g. ("right",) or ("left", "right")
     instruction: ClassVar[str]
-    max_episode_steps: ClassVar[int]  # control steps at CONTROL_HZ
+    #: Control steps at CONTROL_HZ before an evaluation episode is cut: about 1.3x the longest
+    #: deliberate demonstration, so a policy that learned the slow style has time to finish.
+    max_episode_steps: ClassVar[int]
     #: Physics substeps per control step; the timestep is 1 / (CONTROL_HZ * substeps) = 0.98 ms.
     #: The stiff task contacts (time constant 4 ms, objects.py) need at least ~4 steps per time
     #: constant with light parts: at 2 ms a 14 g brick pinched by the gripper chatters and turns.

@@ -77,7 +77,7 @@ class CoinIntoSafe(Task):
     level = "hard"
     arms = ("right",)
     instruction = "put the coin into the safe"
-    max_episode_steps = 330
+    max_episode_steps = 600
     settle_time = 0.5
     tolerances: ClassVar[dict[str, float]] = {
         "clearance_across_slot_mm": (SLOT_HALF[0] - COIN_HALF) * 1000,

@@ -71,7 +71,7 @@ class InsertFlowers(Task):
     level = "middle"
     arms = ("right",)
     instruction = "insert the flower into the vase"
-    max_episode_steps = 330
+    max_episode_steps = 600
     settle_time = 1.0
     tolerances: ClassVar[dict[str, float]] = {
         "radial_clearance_mm": (NECK_R - STEM_R) * 1000,

@@ -71,7 +71,7 @@ class InsertPenCap(Task):
     level = "middle"
     arms = ("left", "right")
     instruction = "put the cap on the pen"
-    max_episode_steps = 450
+    max_episode_steps = 900
     settle_time = 1.0
     tolerances: ClassVar[dict[str, float]] = {
         "radial_clearance_mm": (CAP_BORE - PEN_R) * 1000,

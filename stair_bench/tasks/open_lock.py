@@ -100,7 +100,7 @@ class OpenLock(Task):
     level = "hard"
     arms = ("left", "right")
     instruction = "open the lock with the key"
-    max_episode_steps = 540
+    max_episode_steps = 900
     settle_time = 0.6
     tolerances: ClassVar[dict[str, float]] = {
         "keyhole_clearance_mm": (HOLE_HALF[0] - BLADE_HALF[0]) * 1000,

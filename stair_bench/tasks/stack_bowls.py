@@ -87,7 +87,7 @@ class StackBowls(Task):
     level = "easy"
     arms = ("right",)
     instruction = "put the small bowl into the large bowl"
-    max_episode_steps = 300
+    max_episode_steps = 600
     tolerances: ClassVar[dict[str, float]] = {
         "centre_tolerance_mm": CENTRE_TOL_M * 1000,
         "flat_fit_gap_mm": (LARGE["floor_r"] - SMALL["floor_r"] - SMALL["wall"]) * 1000,

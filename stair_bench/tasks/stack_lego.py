@@ -108,7 +108,7 @@ class StackLego(Task):
     level = "easy"
     arms = ("right",)
     instruction = "stack the brick on the base brick"
-    max_episode_steps = 300
+    max_episode_steps = 600
     tolerances: ClassVar[dict[str, float]] = {
         "wall_clearance_mm": (HALF - WALL - PITCH / 2 - STUD_R) * 1000,
         "chamfer_mm": CHAMFER * 1000,
