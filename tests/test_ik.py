@@ -96,6 +96,6 @@ def test_ik_keeps_the_arms_apart():
         for a in ik.arm_geoms("left")
         for b in ik.arm_geoms("right")
     )
-    assert gap > 0.005
+    assert gap > 0.002
     pos, _ = ik.errors()
     assert max(pos.values()) > 0.01  # it did not reach both: they cannot both be there

@@ -41,7 +41,7 @@ class DualArmIK:
         orientation_cost: float = 0.5,
         posture_cost: float = 1e-3,
         damping: float = 1e-4,
-        arm_clearance: float | None = 0.01,
+        arm_clearance: float | None = 0.003,
     ) -> None:
         """`arm_clearance` [m]: the least distance kept between the arms' collision geoms
         (None: no collision limit)."""
