@@ -118,7 +118,7 @@ def _rgb_stepper(task: str, image_size: int, render_quality: str) -> Callable[[]
 
 
 def bench_generation(
-    task: str = "stack_bowls", style: str = "fluent", image_size: int = 128, episodes: int = 4, workers: int = 2
+    task: str = "stack_bowls", style: str = "fluent", image_size: int = 128, episodes: int = 8, workers: int = 2
 ) -> dict[str, object]:
     """Demo generation with images (3 cameras): frames/s against the env's own rendered step
     rate, and the speed-up of `workers` processes over one (same demos, same content)."""

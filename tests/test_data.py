@@ -101,6 +101,14 @@ def test_generate_asked_for_more_extends_a_finished_file(tmp_path, state_file):
         assert len(f) == 2 and f.attrs["episodes"] == 2
 
 
+def test_rerunning_a_finished_run_leaves_the_file_alone(tmp_path):
+    path = generate(TASK, "fluent", 1, out=tmp_path, images=False, progress=False)
+    before = (path.stat().st_mtime_ns, path.read_bytes())
+    generate(TASK, "fluent", 1, out=tmp_path, images=False, progress=False)
+    assert (path.stat().st_mtime_ns, path.read_bytes()) == before
+    assert not parts_dir(path).exists()
+
+
 def test_resuming_with_another_configuration_is_refused(tmp_path):
     out = tmp_path / "cfg"
     generate(TASK, "fluent", 1, out=out, images=False, progress=False)

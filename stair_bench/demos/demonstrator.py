@@ -16,6 +16,7 @@ import math
 import mujoco
 import numpy as np
 
+from stair_bench.demos.ik import DualArmIK
 from stair_bench.demos.plan import HZ, Segment, travel
 from stair_bench.demos.servo import TcpServo
 from stair_bench.demos.styles import Style
@@ -54,6 +55,11 @@ class Demo:
 def demo_env(task: str, images: bool, image_size: int) -> StairBenchEnv:
     """One env per (task, observation kind) per process: building one costs ~0.5 s."""
     return StairBenchEnv(task, obs_mode="rgb" if images else "state", image_size=image_size)
+
+
+@functools.cache
+def _shared_ik() -> DualArmIK:
+    return DualArmIK()
 
 
 def max_demo_steps(env: StairBenchEnv) -> int:
@@ -115,7 +121,7 @@ def record(task: str, style: Style, seed: int, images: bool = True, image_size: 
     obs, _ = env.reset(seed=seed)
     rec = _Recorder(env, max_demo_steps(env))
     rec.frame(obs)
-    servo = TcpServo(env)
+    servo = TcpServo(env, ik=_shared_ik())
     servo.on_step = rec.step
     episode = style.episode(np.random.default_rng([seed, 7]))
     try:

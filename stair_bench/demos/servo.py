@@ -47,9 +47,10 @@ class TcpServo:
     integrate_below = 0.05 / 30
     max_correction = (0.008, np.deg2rad(4.0))  # (m, rad)
 
-    def __init__(self, env) -> None:
+    def __init__(self, env, ik: DualArmIK | None = None) -> None:
+        """`ik`: a solver to reuse (building one costs ~0.1 s); its state is reset here."""
         self.env = env
-        self.ik = DualArmIK()
+        self.ik = DualArmIK() if ik is None else ik
         self.action = env.unwrapped.data.ctrl[env.unwrapped.robot.actuator_ids].copy()
         self.ik.set_joints(arm_joints(self.action))
         self.commanded = {side: self._pose(*self.ik.tcp_pose(side)) for side in ARM_SIDES}

@@ -10,6 +10,7 @@ Stepping, cameras, styles and recording are shared and live outside tasks/.
 from __future__ import annotations
 
 import abc
+import math
 import dataclasses
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, ClassVar, Literal
@@ -265,11 +266,18 @@ def tilted_down(heading: float, yaw: float = 0.0, pitch: float = np.deg2rad(-30.
 
 def axis_frame(z_axis: np.ndarray, x_hint=(1.0, 0.0, 0.0)) -> np.ndarray:
     """3x3 frame with the given z axis and x as close to `x_hint` (world x) as it can be: the
-    frame of a round target, whose own yaw means nothing, so pose errors are comparable."""
-    z = np.asarray(z_axis, float) / np.linalg.norm(z_axis)
-    x = np.asarray(x_hint, float) - (np.asarray(x_hint, float) @ z) * z
-    x /= np.linalg.norm(x)
-    return np.column_stack([x, np.cross(z, x), z])
+    frame of a round target, whose own yaw means nothing, so pose errors are comparable.
+    Plain float arithmetic: the tasks call it every control step."""
+    zx, zy, zz = (float(v) for v in z_axis)
+    n = math.sqrt(zx * zx + zy * zy + zz * zz)
+    zx, zy, zz = zx / n, zy / n, zz / n
+    hx, hy, hz = x_hint
+    d = hx * zx + hy * zy + hz * zz
+    xx, xy, xz = hx - d * zx, hy - d * zy, hz - d * zz
+    n = math.sqrt(xx * xx + xy * xy + xz * xz)
+    xx, xy, xz = xx / n, xy / n, xz / n
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
 
 
 def yaw_matrix(a: float) -> np.ndarray:
