@@ -10,8 +10,8 @@ Stepping, cameras, styles and recording are shared and live outside tasks/.
 from __future__ import annotations
 
 import abc
-import math
 import dataclasses
+import math
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, ClassVar, Literal
 
