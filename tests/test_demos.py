@@ -74,10 +74,13 @@ def test_replaying_the_actions_reproduces_the_states_bit_exactly():
 
 
 def test_a_demo_is_a_function_of_task_style_and_seed():
+    """Not of what ran before it in the process (the IK solver and envs are reused), so a
+    file's content does not depend on how demos were spread over workers."""
     a = record("stack_bowls", get_style("fluent"), 0, images=False)
-    b = demo("stack_bowls", "fluent", 0)
+    record("stack_bowls", get_style("deliberate"), 5, images=False)
+    b = record("stack_bowls", get_style("fluent"), 0, images=False)
     assert np.array_equal(a.frames["actions"], b.frames["actions"])
-    assert demo("stack_bowls", "fluent", 0).length != 0
+    assert np.array_equal(a.frames["states"], b.frames["states"])
 
 
 def test_deliberate_offset_episodes_come_in_off_target_then_recover():
