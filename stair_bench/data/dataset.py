@@ -1,0 +1,126 @@
+"""A torch Dataset over demo files: what the policies train on.
+
+Sample t of a demo gives the observation at t, the action chunk t..t+H-1 (padded with the
+demo's last action, with a mask), the video clip at t + offsets (clamped to the demo), and
+the frame's phase and key-moment weight (1 within `key_window` frames of a key moment).
+Images stay uint8 and channel-last, (cameras, H, W, 3) and (offsets, cameras, H, W, 3): a
+per-sample channel-first copy costs more than reading them; models permute a whole batch.
+Everything but the images is loaded at construction (small); images are read per frame from
+their one-chunk-per-frame datasets, or decoded once up front with `in_memory=True`. Each
+DataLoader worker opens its own file handles (h5py handles do not survive a fork).
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stair_bench.data.reader import DemoFile
+from stair_bench.errors import ConfigError
+
+
+class DemoDataset(torch.utils.data.Dataset):
+    def __init__(
+        self,
+        paths: str | os.PathLike | Sequence[str | os.PathLike],
+        horizon: int = 16,
+        clip_offsets: Sequence[int] = (-8, -4, 0),
+        cameras: Sequence[str] | None = None,
+        key_window: int = 3,
+        in_memory: bool = False,
+    ) -> None:
+        paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+        if horizon < 1:
+            raise ConfigError(f"horizon must be >= 1, got {horizon}")
+        self.paths = [Path(p) for p in paths]
+        self.horizon = horizon
+        self.clip_offsets = np.asarray(clip_offsets, dtype=np.int64)
+        self.key_window = key_window
+        self.demos: list[dict[str, np.ndarray]] = []
+        self._where: list[tuple[int, str]] = []  # (file, demo group name) per demo
+        index = []
+        for fi, path in enumerate(self.paths):
+            with DemoFile(path) as f:
+                have = f.cameras
+                cams = list(have if cameras is None else cameras)
+                missing = [c for c in cams if c not in have]
+                if missing:
+                    raise ConfigError(f"{path} has no camera(s) {missing}; it has {have}")
+                if fi == 0:
+                    self.cameras = cams
+                elif cams != self.cameras:
+                    raise ConfigError(f"{path} has cameras {cams}, the first file {self.cameras}")
+                for di in range(len(f)):
+                    d = f.demo(di, images=False)
+                    keep = {k: d[k] for k in ("actions", "phase", "key_moment", "obs/qpos", "obs/gripper_width")}
+                    keep["key_weight"] = _near(d["key_moment"].astype(bool), key_window).astype(np.float32)
+                    if in_memory:
+                        keep.update({f"obs/{c}": f.array(di, f"obs/{c}") for c in cams})
+                    self.demos.append(keep)
+                    self._where.append((fi, f.names[di]))
+                    index += [(len(self.demos) - 1, t) for t in range(len(keep["actions"]))]
+        self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
+        self.in_memory = in_memory
+        self._files: dict[int, object] = {}
+        self._pid = -1
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _image(self, demo: int, cam: str, frames: np.ndarray) -> np.ndarray:
+        d = self.demos[demo]
+        if self.in_memory:
+            return d[f"obs/{cam}"][frames]
+        if self._pid != os.getpid():
+            self._files, self._pid = {}, os.getpid()
+        fi, name = self._where[demo]
+        if fi not in self._files:
+            self._files[fi] = DemoFile(self.paths[fi])
+        ds = self._files[fi].file["data"][name][f"obs/{cam}"]
+        return np.stack([read_frame(ds, int(t)) for t in frames])
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        demo, t = (int(v) for v in self.index[k])
+        d = self.demos[demo]
+        n = len(d["actions"])
+        steps = np.arange(t, t + self.horizon)
+        chunk = d["actions"][np.minimum(steps, n - 1)]
+        clip_t = np.clip(t + self.clip_offsets, 0, n - 1)
+        frames = np.unique(np.append(clip_t, t))
+        views = {cam: self._image(demo, cam, frames) for cam in self.cameras}
+        at = {int(f): i for i, f in enumerate(frames)}
+        image = np.stack([views[c][at[t]] for c in self.cameras])  # (cams, H, W, 3)
+        clip = np.stack([[views[c][at[int(f)]] for c in self.cameras] for f in clip_t])  # (offsets, cams, H, W, 3)
+        return {
+            "images": torch.from_numpy(image),
+            "clip": torch.from_numpy(clip),
+            "qpos": torch.from_numpy(d["obs/qpos"][t]),
+            "gripper_width": torch.from_numpy(d["obs/gripper_width"][t]),
+            "actions": torch.from_numpy(chunk),
+            "action_mask": torch.from_numpy(steps < n),
+            "phase": torch.tensor(int(d["phase"][t])),
+            "key_weight": torch.tensor(float(d["key_weight"][t])),
+        }
+
+
+def read_frame(ds, t: int) -> np.ndarray:
+    """Frame t of a one-chunk-per-frame image dataset. Reads and inflates the stored chunk
+    directly when it is plain gzip (what `generate` writes): ~10x less overhead than h5py's
+    selection machinery, which dominates at this size."""
+    if ds.compression == "gzip" and not ds.shuffle and ds.chunks == (1, *ds.shape[1:]):
+        _, raw = ds.id.read_direct_chunk((t, 0, 0, 0))
+        return np.frombuffer(zlib.decompress(raw), dtype=ds.dtype).reshape(ds.shape[1:])
+    return ds[t]
+
+
+def _near(flags: np.ndarray, window: int) -> np.ndarray:
+    """True within `window` frames of any True in `flags`."""
+    if window <= 0 or not flags.any():
+        return flags.copy()
+    kernel = np.ones(2 * window + 1)
+    return np.convolve(flags.astype(float), kernel, mode="same") > 0

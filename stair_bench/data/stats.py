@@ -1,0 +1,150 @@
+"""`stair-bench stats`: what a demo file holds, in the paper's terms (Sec. 3.1, Fig. 4).
+
+alpha is the alignment fraction of a trajectory (frames whose state passes the task's
+alignment test over all frames), averaged over the file's demos. The spread of the
+alignment-phase states is measured on the target-relative pose error: the std of dx and dz
+over every alignment frame, and the area those (dx, dz) points cover on a 1 mm grid.
+With resampling (rate r, weight lambda) the effective alignment count is what the
+up-weighting makes of it: each alignment frame counts 1 + r * lambda times.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stair_bench.data.reader import DemoFile
+
+GRID_M = 0.001  # cell size of the coverage area
+
+
+def coverage_mm2(points: np.ndarray, cell: float = GRID_M) -> float:
+    """Area [mm^2] of the grid cells the (dx, dz) points fall in."""
+    if len(points) == 0:
+        return 0.0
+    cells = np.unique(np.floor(points / cell).astype(np.int64), axis=0)
+    return float(len(cells) * (cell * 1000) ** 2)
+
+
+def file_stats(path: str | os.PathLike, resample: tuple[float, float] | None = None) -> dict[str, Any]:
+    """The figures of one demo file (see the module docstring)."""
+    with DemoFile(path) as f:
+        phases = [f.array(i, "phase").astype(bool) for i in range(len(f))]
+        errors = [f.array(i, "pose_error") for i in range(len(f))]
+        attrs = f.attrs
+        task, style = f.task, f.style
+    lengths = np.array([len(p) for p in phases])
+    align = np.array([int(p.sum()) for p in phases])
+    points = np.concatenate([e[p][:, [0, 2]] for e, p in zip(errors, phases, strict=True)]) if phases else np.zeros((0, 2))
+    episodes = len(phases)
+    attempts = int(attrs["attempts"])
+    out: dict[str, Any] = {
+        "file": str(path),
+        "task": task,
+        "style": style,
+        "episodes": episodes,
+        "attempts": attempts,
+        "failed_seeds": len(json.loads(attrs["failed_seeds"])),
+        "success_rate": episodes / attempts if attempts else 0.0,
+        "frames_total": float(lengths.mean()) if episodes else 0.0,
+        "frames_transport": float((lengths - align).mean()) if episodes else 0.0,
+        "frames_alignment": float(align.mean()) if episodes else 0.0,
+        "alpha": float((align / np.maximum(lengths, 1)).mean()) if episodes else 0.0,
+        "dx_std": float(points[:, 0].std()) if len(points) else 0.0,
+        "dz_std": float(points[:, 1].std()) if len(points) else 0.0,
+        "coverage_mm2": coverage_mm2(points),
+    }
+    if resample is not None:
+        r, lam = resample
+        out["resample"] = {"r": r, "lambda": lam, "effective_alignment": out["frames_alignment"] * (1 + r * lam)}
+    out["_points"] = points
+    return out
+
+
+
+
+def capture_range(task: str) -> float:
+    """The task's capture range [m]: the largest lateral offset that still goes in."""
+    from stair_bench.env import StairBenchEnv
+
+    env = StairBenchEnv(task, obs_mode="state")
+    env.reset(seed=0)
+    clearance = env.task.insertion(env.data).clearance
+    env.close()
+    return float(clearance)
+
+
+def public(stats: dict[str, Any]) -> dict[str, Any]:
+    """The JSON-able part (without the scatter points)."""
+    return {k: v for k, v in stats.items() if not k.startswith("_")}
+
+
+def format_stats(rows: list[dict[str, Any]]) -> str:
+    head = (
+        f"{'task':15s} {'style':10s} {'demos':>5s} {'tries':>5s} {'succ':>5s} {'trans':>6s} {'align':>6s} "
+        f"{'alpha':>5s} {'dx_std':>7s} {'dz_std':>7s} {'area':>7s}"
+    )
+    lines = [head, "  (frames per trajectory; pose spreads in mm; area of alignment (dx, dz) points in mm^2)"]
+    for r in rows:
+        lines.append(
+            f"{r['task']:15s} {r['style']:10s} {r['episodes']:5d} {r['attempts']:5d} {r['success_rate']:5.2f} "
+            f"{r['frames_transport']:6.1f} {r['frames_alignment']:6.1f} {r['alpha']:5.2f} "
+            f"{r['dx_std'] * 1000:7.2f} {r['dz_std'] * 1000:7.2f} {r['coverage_mm2']:7.0f}"
+        )
+        if "resample" in r:
+            rs = r["resample"]
+            lines.append(f"{'':27s} resample r={rs['r']:g} lambda={rs['lambda']:g}: "
+                         f"effective alignment {rs['effective_alignment']:.1f} frames/trajectory")
+    return "\n".join(lines)
+
+
+def plot_stats(rows: list[dict[str, Any]], out: str | os.PathLike) -> None:
+    """Fig. 4-style: per task, the (dx, dz) alignment states of each style over the band of
+    lateral offsets that still go in (the capture range), with inset bars of frames per phase."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stair_bench.paths import atomic_write
+
+    tasks = sorted({r["task"] for r in rows})
+    cols = min(3, len(tasks))
+    nrows = (len(tasks) + cols - 1) // cols
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 4.2 * nrows), squeeze=False)
+    for ax in axes.flat[len(tasks) :]:
+        ax.set_visible(False)
+    colours = {"fluent": "tab:blue", "deliberate": "tab:orange"}
+    order = {"deliberate": 0, "fluent": 1}  # fluent on top: it is the narrower cloud
+    for ax, task in zip(axes.flat, tasks, strict=False):
+        mine = sorted((r for r in rows if r["task"] == task), key=lambda r: order.get(r["style"], 2))
+        capture = capture_range(task)
+        ax.axvspan(-capture * 1000, capture * 1000, color="tab:green", alpha=0.12, label="capture range")
+        for r in mine:
+            p = r["_points"] * 1000
+            ax.scatter(p[:, 0], p[:, 1], s=3, alpha=0.35, color=colours.get(r["style"], "tab:gray"),
+                       label=f"{r['style']} (alpha {r['alpha']:.2f})")
+        ax.axvline(0, color="k", lw=0.5)
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_title(task)
+        ax.set_xlabel("dx to target [mm]")
+        ax.set_ylabel("dz to target [mm]")
+        ax.legend(loc="upper right", fontsize=7, markerscale=3)
+        inset = ax.inset_axes([0.06, 0.62, 0.3, 0.3])
+        names = [r["style"][:5] for r in mine]
+        x = np.arange(len(mine))
+        inset.bar(x - 0.2, [r["frames_transport"] for r in mine], 0.4, label="transport", color="0.6")
+        inset.bar(x + 0.2, [r["frames_alignment"] for r in mine], 0.4, label="alignment", color="tab:red")
+        if "resample" in mine[0]:
+            inset.scatter(x + 0.2, [r["resample"]["effective_alignment"] for r in mine], marker="_", s=80,
+                          color="k", label="effective")
+        inset.set_xticks(x, names, fontsize=6)
+        inset.tick_params(labelsize=6)
+        inset.legend(fontsize=5)
+    fig.tight_layout()
+    atomic_write(Path(out), lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)

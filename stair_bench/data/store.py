@@ -1,0 +1,233 @@
+"""Writing demonstration files: robomimic-like HDF5, safe against interruption.
+
+Layout of `DIR/<task>/<style>.h5` (schema `SCHEMA`):
+
+    attrs: schema, task, style, config (JSON), versions (JSON), attempts, failed_seeds, episodes
+    data/demo_<i>/
+        attrs: task, style, seed, attempt, success, offset, num_samples, key_names
+        obs/<camera>          (T, S, S, 3) uint8, one compressed chunk per frame
+        obs/qpos              (T, 14) float32   obs/gripper_width (T, 2) float32
+        actions               (T, 14) float32   the env's joint targets
+        phase                 (T,) uint8        0 transport, 1 alignment (the task's test)
+        key_conditions        (T, K) uint8      key_moment (T,) uint8: a condition flipped
+        pose_error            (T, 4) float32    dx, dy, dz [m], angle [rad] to the target
+        states                (T, n) float64    mj_getState(mjSTATE_INTEGRATION): exact replay
+        final_state           (n,) float64      the state after the last action
+
+Why it survives Ctrl-C and kill -9: while a run is in progress each finished demo is its own
+file in `<style>.h5.parts/`, written under a temporary name and renamed into place, and
+`<style>.h5` is a small index of external links to them, itself rewritten by rename after
+every demo. Any moment's `<style>.h5` is therefore a valid file holding every finished demo.
+When the run completes, the demos are copied into one self-contained file (renamed over the
+index) and the parts are removed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import zlib
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from stair_bench.errors import StairBenchError
+
+SCHEMA = "stair-bench-demos/1"
+_POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
+IMAGE_COMPRESSION = {"compression": "gzip", "compression_opts": 1}  # fast; ~3x on renders
+
+
+class DatasetError(StairBenchError):
+    """A demonstration file that is damaged, foreign, of another schema, or inconsistent."""
+
+
+def parts_dir(path: Path) -> Path:
+    return path.with_name(path.name + ".parts")
+
+
+def _atomic_h5(path: Path):
+    """An h5py.File written at a temporary name; `_commit` renames it into place."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    return tmp, h5py.File(tmp, "w")
+
+
+def _commit(tmp: Path, path: Path) -> None:
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _write_images(group: h5py.Group, key: str, frames: np.ndarray) -> None:
+    """A (T, H, W, 3) uint8 stream as one gzip chunk per frame. The chunks are deflated on
+    threads (zlib lets go of the GIL) and stored as they are: the same bytes HDF5's own gzip
+    filter would write, readable by any HDF5 reader, in half the time on two cores."""
+    ds = group.create_dataset(key, shape=frames.shape, dtype=np.uint8, chunks=(1, *frames.shape[1:]), **IMAGE_COMPRESSION)
+    level = IMAGE_COMPRESSION["compression_opts"]
+    chunks = list(_POOL.map(lambda f: zlib.compress(f.tobytes(), level), frames))
+    for t, chunk in enumerate(chunks):
+        ds.id.write_direct_chunk((t, 0, 0, 0), chunk)
+
+
+def write_demo_group(group: h5py.Group, demo) -> None:
+    """One demo's datasets and attributes into `group` (see the module docstring)."""
+    for key, value in demo.frames.items():
+        if key.startswith("obs/") and value.ndim == 4:
+            _write_images(group, key, value)
+        elif key == "pose_error":
+            group.create_dataset(key, data=value.astype(np.float32))
+        else:
+            group.create_dataset(key, data=value)
+    group.create_dataset("final_state", data=demo.final_state)
+    group.attrs.update(
+        task=demo.task,
+        style=demo.style,
+        seed=demo.seed,
+        attempt=demo.attempt,
+        index=demo.index,
+        success=demo.success,
+        offset=demo.offset,
+        num_samples=demo.length,
+        key_names=json.dumps(list(demo.key_names)),
+    )
+
+
+class DemoWriter:
+    """Appends demos to `path` in index order; resumes what an interrupted run left.
+
+    `header` holds the file attributes that must match for a run to resume the file (task,
+    style, config); a mismatch is an error, never a silent mix of two configurations.
+    """
+
+    def __init__(self, path: str | os.PathLike, header: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
+        self.path = Path(path)
+        self.parts = parts_dir(self.path)
+        self.header = header
+        self.extra = extra or {}  # attributes not checked on resume (package versions)
+        self.next_index = 0  # the next generator slot to run
+        self._packed = False  # path is a finished, self-contained file
+        self.links: list[tuple[str, str]] = []  # (file relative to path's folder, group)
+        self.attempts = 0
+        self.failed_seeds: list[int] = []
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.exists():
+            self._resume()
+        self._adopt_parts()
+
+    # --- resuming ------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        from stair_bench.data.reader import check_header, open_demo_file
+
+        with open_demo_file(self.path) as f:
+            check_header(f, self.path, self.header)
+            names = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
+            packed = any(f["data"].get(n, getlink=True).__class__ is h5py.HardLink for n in names)
+            self.attempts = int(f.attrs["attempts"])
+            self.failed_seeds = list(json.loads(f.attrs["failed_seeds"]))
+            self.next_index = int(f.attrs["next_index"])
+            links = [(f["data"].get(n, getlink=True), n) for n in names]
+        if packed:  # a finished file: it becomes one part if more demos are appended
+            self._packed = True
+            self.links = [(f"{self.parts.name}/packed.h5", f"/data/{n}") for n in names]
+        else:
+            self.links = [(link.filename, link.path) for link, _ in links]
+
+    def _adopt_parts(self) -> None:
+        """Part files finished after the index was last written (killed in between)."""
+        from stair_bench.data.reader import DEMO_ATTRS
+
+        if self._packed:
+            return
+        while True:
+            i = len(self.links)
+            part = self.parts / f"demo_{i}.h5"
+            if not part.exists():
+                return
+            try:
+                with h5py.File(part, "r") as f:
+                    g = f[f"data/demo_{i}"]
+                    ok = all(a in g.attrs for a in DEMO_ATTRS)
+                    extra = json.loads(f.attrs.get("run", "{}"))
+            except (OSError, KeyError):
+                ok = False
+            if not ok:
+                part.unlink()
+                return
+            self.attempts += int(extra.get("attempts", 1))
+            self.failed_seeds += list(extra.get("failed_seeds", []))
+            self.next_index = int(extra.get("next_index", self.next_index + 1))
+            self.links.append((f"{self.parts.name}/{part.name}", f"/data/demo_{i}"))
+        self._write_index()
+
+    # --- writing -----------------------------------------------------------------------------
+    @property
+    def count(self) -> int:
+        return len(self.links)
+
+    def _unpack(self) -> None:
+        """Before the first change to a finished file: it becomes a part, linked from an index."""
+        self.parts.mkdir(exist_ok=True)
+        if self._packed:
+            os.replace(self.path, self.parts / "packed.h5")
+            self._packed = False
+
+    def skip(self, index: int, attempts: int, failed_seeds: list[int]) -> None:
+        """A generator slot whose every seed failed: counted, and the index rewritten."""
+        self._unpack()
+        self.attempts += attempts
+        self.failed_seeds += failed_seeds
+        self.next_index = index + 1
+        self._write_index()
+
+    def append(self, demo, attempts: int, failed_seeds: list[int]) -> None:
+        """Store one finished demo as the next index (its own part file, then the index)."""
+        i = self.count
+        self._unpack()
+        part = self.parts / f"demo_{i}.h5"
+        tmp, f = _atomic_h5(part)
+        with f:
+            write_demo_group(f.create_group(f"data/demo_{i}"), demo)
+            run = {"attempts": attempts, "failed_seeds": failed_seeds, "next_index": demo.index + 1}
+            f.attrs["run"] = json.dumps(run)
+        _commit(tmp, part)
+        self.attempts += attempts
+        self.failed_seeds += failed_seeds
+        self.next_index = demo.index + 1
+        self.links.append((f"{self.parts.name}/{part.name}", f"/data/demo_{i}"))
+        self._write_index()
+
+    def _attrs(self, f: h5py.File) -> None:
+        header = {**self.extra, **self.header}
+        f.attrs.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in header.items()})
+        f.attrs["next_index"] = self.next_index
+        f.attrs["schema"] = SCHEMA
+        f.attrs["attempts"] = self.attempts
+        f.attrs["failed_seeds"] = json.dumps(self.failed_seeds)
+        f.attrs["episodes"] = self.count
+
+    def _write_index(self) -> None:
+        tmp, f = _atomic_h5(self.path)
+        with f:
+            self._attrs(f)
+            data = f.create_group("data")
+            for i, (file, group) in enumerate(self.links):
+                data[f"demo_{i}"] = h5py.ExternalLink(file, group)
+        _commit(tmp, self.path)
+
+    def finish(self) -> None:
+        """Copy every demo into one self-contained file (renamed over the index); drop the parts."""
+        if not self.parts.exists():
+            return
+        tmp, f = _atomic_h5(self.path)
+        with f:
+            self._attrs(f)
+            data = f.create_group("data")
+            for i, (file, group) in enumerate(self.links):
+                with h5py.File(self.path.parent / file, "r") as src:
+                    src.copy(src[group], data, name=f"demo_{i}")
+        _commit(tmp, self.path)
+        shutil.rmtree(self.parts)
