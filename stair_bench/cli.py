@@ -138,7 +138,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
         from stair_bench.bench import bench_generation
 
         task = "stack_bowls" if args.task == "lift_block" else args.task
-        results = bench_generation(task=task, image_size=args.image_size, workers=args.workers)
+        results = bench_generation(task=task, image_size=args.image_size, episodes=args.episodes, workers=args.workers)
     else:
         results = run_bench(
             task=args.task, image_size=args.image_size, seconds=args.seconds, render_quality=args.quality
@@ -199,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quality", choices=("fast", "full"), default="fast", help="render meshes to measure")
     p.add_argument("--generation", action="store_true", help="measure demo generation (a paper task) instead")
     p.add_argument("--workers", type=int, default=2, help="with --generation: processes to compare with one")
+    p.add_argument("--episodes", type=int, default=8, help="with --generation: demos per measurement")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -39,7 +39,9 @@ def file_stats(path: str | os.PathLike, resample: tuple[float, float] | None = N
         task, style = f.task, f.style
     lengths = np.array([len(p) for p in phases])
     align = np.array([int(p.sum()) for p in phases])
-    points = np.concatenate([e[p][:, [0, 2]] for e, p in zip(errors, phases, strict=True)]) if phases else np.zeros((0, 2))
+    points = (
+        np.concatenate([e[p][:, [0, 2]] for e, p in zip(errors, phases, strict=True)]) if phases else np.zeros((0, 2))
+    )
     episodes = len(phases)
     attempts = int(attrs["attempts"])
     out: dict[str, Any] = {
@@ -63,8 +65,6 @@ def file_stats(path: str | os.PathLike, resample: tuple[float, float] | None = N
         out["resample"] = {"r": r, "lambda": lam, "effective_alignment": out["frames_alignment"] * (1 + r * lam)}
     out["_points"] = points
     return out
-
-
 
 
 def capture_range(task: str) -> float:
@@ -97,8 +97,10 @@ def format_stats(rows: list[dict[str, Any]]) -> str:
         )
         if "resample" in r:
             rs = r["resample"]
-            lines.append(f"{'':27s} resample r={rs['r']:g} lambda={rs['lambda']:g}: "
-                         f"effective alignment {rs['effective_alignment']:.1f} frames/trajectory")
+            lines.append(
+                f"{'':27s} resample r={rs['r']:g} lambda={rs['lambda']:g}: "
+                f"effective alignment {rs['effective_alignment']:.1f} frames/trajectory"
+            )
     return "\n".join(lines)
 
 
@@ -126,8 +128,14 @@ def plot_stats(rows: list[dict[str, Any]], out: str | os.PathLike) -> None:
         ax.axvspan(-capture * 1000, capture * 1000, color="tab:green", alpha=0.12, label="capture range")
         for r in mine:
             p = r["_points"] * 1000
-            ax.scatter(p[:, 0], p[:, 1], s=3, alpha=0.35, color=colours.get(r["style"], "tab:gray"),
-                       label=f"{r['style']} (alpha {r['alpha']:.2f})")
+            ax.scatter(
+                p[:, 0],
+                p[:, 1],
+                s=3,
+                alpha=0.35,
+                color=colours.get(r["style"], "tab:gray"),
+                label=f"{r['style']} (alpha {r['alpha']:.2f})",
+            )
         ax.axvline(0, color="k", lw=0.5)
         ax.axhline(0, color="k", lw=0.5)
         ax.set_title(task)
@@ -140,8 +148,14 @@ def plot_stats(rows: list[dict[str, Any]], out: str | os.PathLike) -> None:
         inset.bar(x - 0.2, [r["frames_transport"] for r in mine], 0.4, label="transport", color="0.6")
         inset.bar(x + 0.2, [r["frames_alignment"] for r in mine], 0.4, label="alignment", color="tab:red")
         if "resample" in mine[0]:
-            inset.scatter(x + 0.2, [r["resample"]["effective_alignment"] for r in mine], marker="_", s=80,
-                          color="k", label="effective")
+            inset.scatter(
+                x + 0.2,
+                [r["resample"]["effective_alignment"] for r in mine],
+                marker="_",
+                s=80,
+                color="k",
+                label="effective",
+            )
         inset.set_xticks(x, names, fontsize=6)
         inset.tick_params(labelsize=6)
         inset.legend(fontsize=5)

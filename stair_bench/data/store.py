@@ -66,7 +66,9 @@ def _write_images(group: h5py.Group, key: str, frames: np.ndarray) -> None:
     """A (T, H, W, 3) uint8 stream as one gzip chunk per frame. The chunks are deflated on
     threads (zlib lets go of the GIL) and stored as they are: the same bytes HDF5's own gzip
     filter would write, readable by any HDF5 reader, in half the time on two cores."""
-    ds = group.create_dataset(key, shape=frames.shape, dtype=np.uint8, chunks=(1, *frames.shape[1:]), **IMAGE_COMPRESSION)
+    ds = group.create_dataset(
+        key, shape=frames.shape, dtype=np.uint8, chunks=(1, *frames.shape[1:]), **IMAGE_COMPRESSION
+    )
     level = IMAGE_COMPRESSION["compression_opts"]
     chunks = list(_POOL.map(lambda f: zlib.compress(f.tobytes(), level), frames))
     for t, chunk in enumerate(chunks):
