@@ -65,7 +65,7 @@ def _commit(tmp: Path, path: Path) -> None:
 def _write_images(group: h5py.Group, key: str, frames: np.ndarray) -> None:
     """A (T, H, W, 3) uint8 stream as one gzip chunk per frame. The chunks are deflated on
     threads (zlib lets go of the GIL) and stored as they are: the same bytes HDF5's own gzip
-    filter would write, readable by any HDF5 reader, in half the time on two cores."""
+    filter would write, readable by any HDF5 reader, in less time on two cores."""
     ds = group.create_dataset(
         key, shape=frames.shape, dtype=np.uint8, chunks=(1, *frames.shape[1:]), **IMAGE_COMPRESSION
     )
