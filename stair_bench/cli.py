@@ -100,9 +100,12 @@ def cmd_stats(args: argparse.Namespace) -> None:
     resample = None
     if args.resample is not None:
         try:
-            r, lam = (float(v) for v in args.resample.split(","))
+            r, lam = args.resample.split(",")
+            r, lam = int(r), float(lam)
         except ValueError:
-            raise ConfigError(f"--resample takes 'r,lambda' (e.g. 0.5,2), got {args.resample!r}") from None
+            raise ConfigError(
+                f"--resample takes 'r,lambda': a radius in frames and a weight (e.g. 10,4), got {args.resample!r}"
+            ) from None
         resample = (r, lam)
     rows = [file_stats(path, resample) for path in args.files]
     if args.plot:
@@ -169,7 +172,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("files", nargs="+", metavar="FILE")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="OUT.png", help="Fig. 4-style figure of the alignment states")
-    p.add_argument("--resample", metavar="r,lambda", help="also the effective alignment count after up-weighting")
+    p.add_argument(
+        "--resample",
+        metavar="r,lambda",
+        help="also the effective alignment count after paper Eq. 2's up-weighting (radius in frames, weight)",
+    )
     p.set_defaults(func=cmd_stats)
 
     p = sub.add_parser("video", help="a recorded demo (FILE --demo i) or a short clip of a task scene")

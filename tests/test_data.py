@@ -206,17 +206,39 @@ def test_dataset_rejects_a_missing_camera(image_file):
 
 def test_stats_json_and_plot(state_file, image_file, tmp_path, capsys):
     plot = tmp_path / "fig4.png"
-    assert main(["stats", str(state_file), str(image_file), "--json", "--plot", str(plot), "--resample", "0.5,2"]) == 0
+    assert main(["stats", str(state_file), str(image_file), "--json", "--plot", str(plot), "--resample", "5,3"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert [r["style"] for r in rows] == ["fluent", "deliberate"]
     for r in rows:
         for key in ("alpha", "frames_transport", "frames_alignment", "success_rate", "attempts", "episodes"):
             assert key in r
         assert 0 < r["alpha"] < 1 and r["dx_std"] > 0 and r["dz_std"] > 0
-        assert r["resample"]["effective_alignment"] == pytest.approx(r["frames_alignment"] * 2)
+        eff = r["resample"]["effective_alignment"]
+        assert r["frames_alignment"] < eff <= 3 * r["frames_alignment"]
     direct = file_stats(state_file)
     assert direct["episodes"] == 2 and direct["success_rate"] <= 1.0
     assert plot.stat().st_size > 10_000
+
+
+def test_resample_weights_follow_eq_2():
+    from stair_bench.data.dataset import critical_window, resample_weights
+
+    key = np.zeros(30, np.uint8)
+    key[[5, 20]] = 1
+    w = resample_weights(key, 2, 4.0)
+    inside = {3, 4, 5, 6, 7, 18, 19, 20, 21, 22}
+    assert [t for t in range(30) if w[t] == 4.0] == sorted(inside)
+    assert set(np.unique(w)) == {1.0, 4.0}
+    assert critical_window(key, 0).sum() == 2 and not critical_window(np.zeros(5), 3).any()
+    # the loss of Eq. 2 normalises by the summed weight
+    loss = np.arange(30.0)
+    eq2 = (w * loss).sum() / w.sum()
+    assert eq2 == pytest.approx(np.average(loss, weights=w))
+
+
+def test_stats_rejects_a_bad_resample_argument(state_file, capsys):
+    assert main(["stats", str(state_file), "--resample", "0.5"]) == 2
+    assert "radius in frames" in capsys.readouterr().err
 
 
 def test_video_of_a_recorded_demo(image_file, tmp_path):

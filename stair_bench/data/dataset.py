@@ -2,7 +2,8 @@
 
 Sample t of a demo gives the observation at t, the action chunk t..t+H-1 (padded with the
 demo's last action, with a mask), the video clip at t + offsets (clamped to the demo), and
-the frame's phase and key-moment weight (1 within `key_window` frames of a key moment).
+the frame's phase and key-moment weight (1 inside paper Eq. 2's critical window of radius
+`key_window` frames around the key moments, else 0; Eq. 2's w_t = 1 + (lambda - 1) * it).
 Images stay uint8 and channel-last, (cameras, H, W, 3) and (offsets, cameras, H, W, 3): a
 per-sample channel-first copy costs more than reading them; models permute a whole batch.
 Everything but the images is loaded at construction (small); images are read per frame from
@@ -58,7 +59,7 @@ class DemoDataset(torch.utils.data.Dataset):
                 for di in range(len(f)):
                     d = f.demo(di, images=False)
                     keep = {k: d[k] for k in ("actions", "phase", "key_moment", "obs/qpos", "obs/gripper_width")}
-                    keep["key_weight"] = _near(d["key_moment"].astype(bool), key_window).astype(np.float32)
+                    keep["key_weight"] = critical_window(d["key_moment"], key_window).astype(np.float32)
                     if in_memory:
                         keep.update({f"obs/{c}": f.array(di, f"obs/{c}") for c in cams})
                     self.demos.append(keep)
@@ -118,9 +119,15 @@ def read_frame(ds, t: int) -> np.ndarray:
     return ds[t]
 
 
-def _near(flags: np.ndarray, window: int) -> np.ndarray:
-    """True within `window` frames of any True in `flags`."""
-    if window <= 0 or not flags.any():
+def critical_window(key_moment: np.ndarray, radius: int) -> np.ndarray:
+    """Paper Eq. 2's window W = {t : min_k |t - k| <= r} around the key moments (bool, (T,))."""
+    flags = np.asarray(key_moment).astype(bool)
+    if radius <= 0 or not flags.any():
         return flags.copy()
-    kernel = np.ones(2 * window + 1)
-    return np.convolve(flags.astype(float), kernel, mode="same") > 0
+    kernel = np.ones(2 * radius + 1)
+    return np.convolve(flags.astype(float), kernel, mode="same") > 0.5
+
+
+def resample_weights(key_moment: np.ndarray, radius: int, lam: float) -> np.ndarray:
+    """Paper Eq. 2's per-frame weights: lambda inside the critical window, 1 elsewhere."""
+    return np.where(critical_window(key_moment, radius), float(lam), 1.0)

@@ -4,8 +4,9 @@ alpha is the alignment fraction of a trajectory (frames whose state passes the t
 alignment test over all frames), averaged over the file's demos. The spread of the
 alignment-phase states is measured on the target-relative pose error: the std of dx and dz
 over every alignment frame, and the area those (dx, dz) points cover on a 1 mm grid.
-With resampling (rate r, weight lambda) the effective alignment count is what the
-up-weighting makes of it: each alignment frame counts 1 + r * lambda times.
+With critical-segment resampling (paper Eq. 2: frames within r frames of a key moment weigh
+lambda, the others 1) the effective alignment count is the summed weight of the alignment
+frames per trajectory, as in the paper's Fig. 4 inset.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from stair_bench.data.dataset import resample_weights
 from stair_bench.data.reader import DemoFile
 
 GRID_M = 0.001  # cell size of the coverage area
@@ -30,10 +32,11 @@ def coverage_mm2(points: np.ndarray, cell: float = GRID_M) -> float:
     return float(len(cells) * (cell * 1000) ** 2)
 
 
-def file_stats(path: str | os.PathLike, resample: tuple[float, float] | None = None) -> dict[str, Any]:
-    """The figures of one demo file (see the module docstring)."""
+def file_stats(path: str | os.PathLike, resample: tuple[int, float] | None = None) -> dict[str, Any]:
+    """The figures of one demo file (see the module docstring); `resample` = (r frames, lambda)."""
     with DemoFile(path) as f:
         phases = [f.array(i, "phase").astype(bool) for i in range(len(f))]
+        keys = [f.array(i, "key_moment") for i in range(len(f))]
         errors = [f.array(i, "pose_error") for i in range(len(f))]
         attrs = f.attrs
         task, style = f.task, f.style
@@ -62,7 +65,8 @@ def file_stats(path: str | os.PathLike, resample: tuple[float, float] | None = N
     }
     if resample is not None:
         r, lam = resample
-        out["resample"] = {"r": r, "lambda": lam, "effective_alignment": out["frames_alignment"] * (1 + r * lam)}
+        weighted = [resample_weights(k, r, lam)[p].sum() for k, p in zip(keys, phases, strict=True)]
+        out["resample"] = {"r": r, "lambda": lam, "effective_alignment": float(np.mean(weighted)) if weighted else 0.0}
     out["_points"] = points
     return out
 
