@@ -1,0 +1,79 @@
+"""The observation encoder (the paper's VLM slot): camera images + proprioception + the task's
+instruction -> a sequence of tokens.
+
+Small and trained from scratch so that it runs on a CPU: per camera a strided CNN with
+GroupNorm whose last feature map is cut into spatial tokens; a linear token for the joint
+state; an embedding of the instruction (one per task: the benchmark's instructions are fixed
+strings). A bigger pretrained backbone can replace it on a GPU as long as it returns
+(B, N, dim) tokens.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def conv_block(c_in: int, c_out: int, stride: int = 2) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1),
+        nn.GroupNorm(min(8, c_out), c_out),
+        nn.SiLU(),
+    )
+
+
+class CameraCNN(nn.Module):
+    """(B, 3, H, W) uint8 or float -> (B, grid*grid, dim) tokens."""
+
+    def __init__(self, dim: int = 128, width: int = 32, grid: int = 4) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            conv_block(3, width),
+            conv_block(width, width),
+            conv_block(width, 2 * width),
+            conv_block(2 * width, 2 * width),
+            nn.AdaptiveAvgPool2d(grid),
+        )
+        self.proj = nn.Linear(2 * width, dim)
+        self.pos = nn.Parameter(torch.zeros(grid * grid, dim))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.float() / 255.0 if images.dtype == torch.uint8 else images
+        feats = self.net(x * 2.0 - 1.0)  # (B, C, g, g)
+        tokens = feats.flatten(2).transpose(1, 2)  # (B, g*g, C)
+        return self.proj(tokens) + self.pos
+
+
+class ObservationEncoder(nn.Module):
+    """Images of `n_cameras` views, proprioception and a task id -> (B, N, dim) tokens.
+
+    Images come channel-last from the dataset, (B, cams, H, W, 3) uint8; they are permuted
+    here, per batch."""
+
+    def __init__(
+        self,
+        n_cameras: int = 3,
+        n_tasks: int = 8,
+        proprio_dim: int = 14,
+        dim: int = 128,
+        width: int = 32,
+        grid: int = 4,
+    ) -> None:
+        super().__init__()
+        self.cameras = nn.ModuleList(CameraCNN(dim, width, grid) for _ in range(n_cameras))
+        self.camera_embed = nn.Parameter(torch.zeros(n_cameras, 1, dim))
+        self.proprio = nn.Sequential(nn.Linear(proprio_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.instruction = nn.Embedding(n_tasks, dim)
+        self.norm = nn.LayerNorm(dim)
+        self.dim = dim
+
+    @property
+    def n_tokens(self) -> int:
+        return sum(c.pos.shape[0] for c in self.cameras) + 2
+
+    def forward(self, images: torch.Tensor, proprio: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        x = images.permute(0, 1, 4, 2, 3)  # (B, cams, 3, H, W)
+        tokens = [cnn(x[:, i]) + self.camera_embed[i] for i, cnn in enumerate(self.cameras)]
+        tokens.append(self.proprio(proprio).unsqueeze(1))
+        tokens.append(self.instruction(task).unsqueeze(1))
+        return self.norm(torch.cat(tokens, dim=1))

@@ -1,0 +1,120 @@
+"""Policies built from the shared parts, so that rows of the paper's Table 2 differ by one factor.
+
+* `ChunkPolicy` (baseline, resample): observation encoder -> tokens; query module -> K
+  conditioning tokens learned through the action loss only; DiT action expert by flow
+  matching on action chunks. `resample` is the same model trained with paper Eq. 2's weights.
+* `BCPolicy` (bc): an independent, simpler policy for the paper's Part A claim: its own CNN,
+  mean-pooled tokens, an MLP that regresses the whole chunk.
+
+Batches are DemoDataset items collated: images (B, cams, H, W, 3) uint8, qpos (B, 14),
+actions (B, H, 14), action_mask (B, H), task (B,) task index, optional weight (B,).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import nn
+
+from stair_bench.policy.action_expert import ActionExpert, FlowMatching
+from stair_bench.policy.encoder import ObservationEncoder
+from stair_bench.policy.query import QFormer
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    n_cameras: int = 3
+    n_tasks: int = 8
+    action_dim: int = 14
+    horizon: int = 16
+    dim: int = 128
+    cnn_width: int = 32
+    grid: int = 4
+    queries: int = 8
+    query_layers: int = 2
+    expert_layers: int = 4
+    heads: int = 4
+    flow_steps: int = 10
+
+
+class Normalizer(nn.Module):
+    """Per-dimension standardisation of qpos and actions, fitted on the training data and
+    saved with the model (buffers)."""
+
+    def __init__(self, dim: int = 14) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def fit(self, x: torch.Tensor) -> Normalizer:
+        flat = x.reshape(-1, x.shape[-1]).float()
+        self.mean.copy_(flat.mean(0))
+        self.std.copy_(flat.std(0).clamp(min=1e-3))
+        return self
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    def inverse(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.std + self.mean
+
+
+def weighted_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    """Paper Eq. 2: sum_t w_t l_t / sum_t w_t (plain mean without weights)."""
+    if weight is None:
+        return per_sample.mean()
+    w = weight.float()
+    return (w * per_sample).sum() / w.sum().clamp(min=1e-8)
+
+
+class ChunkPolicy(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
+        self.query = QFormer(cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
+        self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.dim, cfg.expert_layers, cfg.heads)
+        self.flow = FlowMatching(steps=cfg.flow_steps)
+        self.qpos_norm = Normalizer(cfg.action_dim)
+        self.action_norm = Normalizer(cfg.action_dim)
+
+    def context(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
+        return torch.cat([tokens, self.query(tokens)], dim=1)
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        actions = self.action_norm(batch["actions"])
+        per_sample = self.flow.loss(self.expert, actions, self.context(batch), batch.get("action_mask"))
+        return weighted_mean(per_sample, batch.get("weight"))
+
+    @torch.no_grad()
+    def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        """An action chunk (B, H, 14) in the env's units."""
+        return self.action_norm.inverse(self.flow.sample(self.expert, self.context(batch), generator))
+
+
+class BCPolicy(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
+        self.head = nn.Sequential(
+            nn.Linear(cfg.dim, 4 * cfg.dim), nn.SiLU(), nn.Linear(4 * cfg.dim, cfg.horizon * cfg.action_dim)
+        )
+        self.qpos_norm = Normalizer(cfg.action_dim)
+        self.action_norm = Normalizer(cfg.action_dim)
+
+    def _predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
+        return self.head(tokens.mean(dim=1)).view(-1, self.cfg.horizon, self.cfg.action_dim)
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        err = (self._predict(batch) - self.action_norm(batch["actions"])).pow(2).mean(dim=-1)
+        mask = batch.get("action_mask")
+        per_sample = err.mean(-1) if mask is None else (err * mask).sum(-1) / mask.float().sum(-1).clamp(min=1)
+        return weighted_mean(per_sample, batch.get("weight"))
+
+    @torch.no_grad()
+    def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.action_norm.inverse(self._predict(batch))

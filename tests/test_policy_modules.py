@@ -1,0 +1,103 @@
+"""The shared model parts: observation encoder, Q-Former, DiT action expert with flow matching."""
+
+from __future__ import annotations
+
+import torch
+
+from stair_bench.policy.action_expert import ActionExpert, FlowMatching
+from stair_bench.policy.encoder import ObservationEncoder
+from stair_bench.policy.query import QFormer
+
+
+def test_shapes_and_a_finite_loss_that_trains_every_part():
+    torch.manual_seed(0)
+    enc = ObservationEncoder(n_cameras=3, n_tasks=6, dim=64, width=16)
+    qf = QFormer(dim=64, n_queries=8, layers=1)
+    expert = ActionExpert(action_dim=14, horizon=8, dim=64, layers=2)
+    images = torch.randint(0, 255, (2, 3, 64, 64, 3), dtype=torch.uint8)  # channel-last, as served
+    tokens = enc(images, torch.randn(2, 14), torch.tensor([0, 5]))
+    assert tokens.shape == (2, enc.n_tokens, 64) == (2, 3 * 16 + 2, 64)
+    cond = qf(tokens)
+    assert cond.shape == (2, 8, 64)
+    context = torch.cat([tokens, cond], dim=1)
+    actions = torch.randn(2, 8, 14)
+    mask = torch.ones(2, 8, dtype=torch.bool)
+    mask[1, 5:] = False
+    fm = FlowMatching(steps=4)
+    loss = fm.loss(expert, actions, context, mask)
+    assert loss.shape == (2,) and torch.isfinite(loss).all()
+    # DiT's output and AdaLN gates start at zero: after one step the gradient reaches everything.
+    params = [*enc.parameters(), *qf.parameters(), *expert.parameters()]
+    opt = torch.optim.SGD(params, lr=0.1)
+    loss.mean().backward()
+    opt.step()
+    opt.zero_grad()
+    context = torch.cat([enc(images, torch.randn(2, 14), torch.tensor([0, 5])), qf(tokens.detach())], dim=1)
+    fm.loss(expert, actions, context, mask).mean().backward()
+    for name, module in (("encoder", enc), ("query", qf), ("expert", expert)):
+        grads = [p.grad for p in module.parameters() if p.requires_grad]
+        assert any(g is not None and g.abs().sum() > 0 for g in grads), name
+    chunk = fm.sample(expert, context.detach())
+    assert chunk.shape == (2, 8, 14)
+
+
+def test_flow_matching_recovers_a_bimodal_action_distribution():
+    """Context A: actions at +-1 with equal odds (a regressor would answer 0); context B: 0.5."""
+    torch.manual_seed(0)
+    dim = 32
+    expert = ActionExpert(action_dim=2, horizon=4, dim=dim, layers=2)
+    contexts = torch.randn(2, 1, dim)
+    fm = FlowMatching(steps=20)
+    opt = torch.optim.Adam(expert.parameters(), lr=2e-3)
+
+    def batch(n: int):
+        which = torch.randint(0, 2, (n,))
+        sign = torch.randint(0, 2, (n,)).float() * 2 - 1
+        value = torch.where(which == 0, sign, torch.full_like(sign, 0.5))
+        return value[:, None, None].expand(n, 4, 2).clone(), contexts[which]
+
+    for _ in range(400):
+        a, c = batch(128)
+        loss = fm.loss(expert, a, c).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    g = torch.Generator().manual_seed(1)
+    a_samples = fm.sample(expert, contexts[[0]].expand(400, -1, -1), generator=g).mean(dim=(1, 2))
+    b_samples = fm.sample(expert, contexts[[1]].expand(400, -1, -1), generator=g).mean(dim=(1, 2))
+    positive = (a_samples > 0).float().mean()
+    assert 0.3 < positive < 0.7  # both modes
+    assert (a_samples.abs() - 1).abs().median() < 0.2  # at +-1, not collapsed to the mean
+    assert (b_samples - 0.5).abs().median() < 0.1
+
+
+def _batch(n: int = 3, horizon: int = 8):
+    return {
+        "images": torch.randint(0, 255, (n, 3, 32, 32, 3), dtype=torch.uint8),
+        "qpos": torch.randn(n, 14),
+        "actions": torch.randn(n, horizon, 14),
+        "action_mask": torch.ones(n, horizon, dtype=torch.bool),
+        "task": torch.arange(n) % 6,
+    }
+
+
+def test_policies_give_chunks_in_env_units_and_weighted_losses():
+    from stair_bench.policy.models import BCPolicy, ChunkPolicy, ModelConfig, weighted_mean
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(n_tasks=6, horizon=8, dim=32, cnn_width=8, queries=4, query_layers=1, expert_layers=1)
+    batch = _batch()
+    for cls in (ChunkPolicy, BCPolicy):
+        policy = cls(cfg)
+        policy.action_norm.fit(batch["actions"] * 0.01 + 0.3)  # stats of data far from N(0, 1)
+        loss = policy.loss(batch)
+        assert loss.ndim == 0 and torch.isfinite(loss)
+        chunk = policy.act(batch)
+        assert chunk.shape == (3, 8, 14)
+        if cls is BCPolicy:  # untrained regressor: its output is the de-normalised head
+            assert torch.isfinite(chunk).all()
+    # Eq. 2 weighting: a sample with weight 0 does not count
+    per = torch.tensor([1.0, 3.0, 5.0])
+    assert weighted_mean(per, torch.tensor([1.0, 1.0, 0.0])) == 2.0
+    assert weighted_mean(per, None) == 3.0
+    assert weighted_mean(per, torch.tensor([4.0, 1.0, 1.0])) == torch.tensor((4 + 3 + 5) / 6.0)
