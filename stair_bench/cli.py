@@ -118,6 +118,42 @@ def cmd_stats(args: argparse.Namespace) -> None:
         print(f"wrote {args.plot}", file=sys.stderr if args.json else sys.stdout)
 
 
+def cmd_train(args: argparse.Namespace) -> None:
+    from stair_bench.harness.train import train
+
+    run = train(args.policy, args.data, args.tasks, args.profile, args.out, args.data_dir, args.device, args.seed)
+    print(f"trained {run}")
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    from stair_bench.harness.evaluate import evaluate, format_table
+
+    path = evaluate(args.checkpoint, args.trials, args.device, args.video)
+    print(format_table(json.loads(path.read_text())))
+    print(f"wrote {path}")
+
+
+def cmd_run(args: argparse.Namespace) -> None:
+    from stair_bench.harness.evaluate import evaluate, format_table
+    from stair_bench.harness.train import train
+
+    run = train(args.policy, args.data, args.tasks, args.profile, args.out, args.data_dir, args.device, args.seed)
+    path = evaluate(run, None, args.device)
+    print(format_table(json.loads(path.read_text())))
+    print(f"wrote {path}")
+
+
+def _train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", required=True, help="a preset in policies/ (baseline, resample, bc)")
+    p.add_argument("--data", default="fluent", help="fluent or deliberate demonstrations")
+    p.add_argument("--tasks", nargs="+", help="task names (default: the six paper tasks)")
+    p.add_argument("--profile", default="smoke", help="smoke, cpu or paper")
+    p.add_argument("--out", default="runs", help="runs folder")
+    p.add_argument("--data-dir", default="data", help="demo files go to DATA_DIR/<profile>/")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--seed", type=int, default=0)
+
+
 def cmd_view(args: argparse.Namespace) -> None:
     from stair_bench.env import StairBenchEnv, has_display
     from stair_bench.errors import DisplayError
@@ -167,6 +203,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--no-images", action="store_true", help="record states only (fast)")
     p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("train", help="train one multi-task policy on a data condition")
+    _train_args(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="closed-loop rollouts of a trained run; writes results.json")
+    p.add_argument("checkpoint", help="a run folder (or its checkpoint.pt)")
+    p.add_argument("--trials", type=int, help="per task (default: the profile's)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--video", action="store_true", help="also write an mp4 per trial")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("run", help="generate the data if missing, train, evaluate, print the table")
+    _train_args(p)
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")
     p.add_argument("files", nargs="+", metavar="FILE")

@@ -1,0 +1,90 @@
+"""Profiles (how big a study is) and policy presets (`policies/<name>.toml`: what is trained).
+
+A run is (policy preset, data condition, profile). The profile fixes the data (demos per task,
+image size), the model width, the training budget and the evaluation; the preset fixes the
+model kind and the loss. Changing one never changes the other.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+from stair_bench.errors import ConfigError, UnknownNameError
+from stair_bench.policy.models import ModelConfig
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+
+@dataclasses.dataclass(frozen=True)
+class Profile:
+    name: str
+    episodes: int  # demos per task and style
+    image_size: int
+    steps: int  # training steps
+    batch_size: int
+    lr: float
+    trials: int  # evaluation rollouts per task
+    max_steps: int | None  # cap on the evaluation horizon (None: the task's own)
+    model: dict = dataclasses.field(default_factory=dict)  # ModelConfig overrides
+    checkpoint_every: int = 500
+
+
+PROFILES: dict[str, Profile] = {
+    # Seconds to a few minutes on 2 cores: plumbing only (CI and tests).
+    "smoke": Profile(
+        "smoke", episodes=1, image_size=32, steps=20, batch_size=8, lr=3e-4, trials=1, max_steps=40,
+        model={"dim": 32, "cnn_width": 8, "queries": 4, "query_layers": 1, "expert_layers": 1, "horizon": 8,
+               "flow_steps": 4},
+        checkpoint_every=10,
+    ),
+    # The most informative study a 2-core machine finishes in about an hour per row.
+    "cpu": Profile(
+        "cpu", episodes=10, image_size=64, steps=4000, batch_size=32, lr=3e-4, trials=5, max_steps=None,
+        model={"dim": 128, "cnn_width": 32, "expert_layers": 4, "horizon": 16},
+    ),
+    # The paper's protocol: 100 demos per task, 15 trials per task; for a GPU.
+    "paper": Profile(
+        "paper", episodes=100, image_size=128, steps=30000, batch_size=64, lr=1e-4, trials=15, max_steps=None,
+        model={"dim": 256, "cnn_width": 64, "expert_layers": 6, "horizon": 16},
+        checkpoint_every=2000,
+    ),
+}  # fmt: skip
+
+
+def get_profile(name: str) -> Profile:
+    if name not in PROFILES:
+        raise UnknownNameError("profile", name, PROFILES)
+    return PROFILES[name]
+
+
+def presets_dir() -> Path:
+    """`policies/` at the top of the repository (an installed package looks there first)."""
+    return Path(__file__).resolve().parents[2] / "policies"
+
+
+def load_preset(name: str) -> dict:
+    path = presets_dir() / f"{name}.toml"
+    if not path.exists():
+        names = sorted(p.stem for p in presets_dir().glob("*.toml"))
+        raise UnknownNameError("policy", name, names)
+    with open(path, "rb") as f:
+        preset = tomllib.load(f)
+    if preset.get("model") not in ("chunk", "bc"):
+        raise ConfigError(f"{path}: model must be 'chunk' or 'bc', got {preset.get('model')!r}")
+    preset["name"] = name
+    return preset
+
+
+def model_config(profile: Profile, n_tasks: int) -> ModelConfig:
+    return ModelConfig(n_tasks=n_tasks, **profile.model)
+
+
+def config_hash(config: dict) -> str:
+    """A short, stable hash of a run's configuration (for results and checkpoints)."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]

@@ -1,0 +1,148 @@
+"""`stair-bench eval`: closed-loop rollouts of a checkpoint, tables like the paper's 2 and 3.
+
+Evaluation seeds are `EVAL_SEED_BASE + trial`, far above every seed a generator can draw
+(slot + retry * 10^6 < 10^8), so no evaluation scene was ever a training scene. A trial
+succeeds if the task reports success at any step before the horizon. Execution is receding
+horizon: the first half of each predicted chunk is executed, then the policy replans from the
+new observation.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stair_bench.env import StairBenchEnv
+from stair_bench.harness.config import Profile, config_hash, get_profile
+from stair_bench.harness.train import build_policy, pick_device, task_names
+from stair_bench.policy.models import ModelConfig
+from stair_bench.robot import CAMERAS
+
+EVAL_SEED_BASE = 1_000_000_000
+
+
+def eval_seeds(trials: int) -> list[int]:
+    return [EVAL_SEED_BASE + k for k in range(trials)]
+
+
+def load_checkpoint(path: str | Path, device: str = "auto"):
+    from stair_bench.errors import ConfigError
+
+    path = Path(path)
+    ckpt = path / "checkpoint.pt" if path.is_dir() else path
+    if not ckpt.exists():
+        raise ConfigError(f"{ckpt}: no checkpoint; train one with `stair-bench train`")
+    dev = pick_device(device)
+    state = torch.load(ckpt, map_location=dev, weights_only=False)
+    config = state["config"]
+    model = build_policy(config["policy"], ModelConfig(**config["model"])).to(dev)
+    model.load_state_dict(state["model"])
+    model.eval()
+    return model, config, state["step"], dev
+
+
+def rollout(model, task: str, task_index: int, seed: int, profile: Profile, dev, video: bool = False) -> dict:
+    env = StairBenchEnv(task, obs_mode="rgb", image_size=profile.image_size, render_mode="rgb_array" if video else None)
+    obs, _ = env.reset(seed=seed)
+    horizon = (
+        env.task.max_episode_steps if profile.max_steps is None else min(profile.max_steps, env.task.max_episode_steps)
+    )
+    execute = max(1, model.cfg.horizon // 2)
+    success, steps, frames = False, 0, []
+    generator = torch.Generator(device=dev).manual_seed(seed)
+    while steps < horizon and not success:
+        batch = {
+            "images": torch.from_numpy(np.stack([obs[f"{c}_image"] for c in CAMERAS]))[None].to(dev),
+            "qpos": torch.from_numpy(obs["qpos"])[None].to(dev),
+            "task": torch.tensor([task_index], device=dev),
+        }
+        chunk = model.act(batch, generator=generator)[0].cpu().numpy()
+        for action in chunk[:execute]:
+            obs, _, terminated, _, info = env.step(action.astype(np.float32))
+            steps += 1
+            if video:
+                frames.append(env.render())
+            if info["is_success"]:
+                success = True
+            if terminated or success or steps >= horizon:
+                break
+    env.close()
+    return {"task": task, "level": env.task.level, "seed": seed, "success": success, "steps": steps, "_frames": frames}
+
+
+def evaluate(
+    checkpoint: str | Path, trials: int | None = None, device: str = "auto", video: bool = False, progress: bool = True
+) -> Path:
+    """Roll out a checkpoint on every task it was trained on; writes results.json beside it."""
+    from tqdm import tqdm
+
+    from stair_bench import __version__
+    from stair_bench.video import write_video
+
+    model, config, step, dev = load_checkpoint(checkpoint, device)
+    profile = get_profile(config["profile"])
+    trials = profile.trials if trials is None else trials
+    all_tasks = task_names()
+    run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
+    jobs = [(t, s) for t in config["tasks"] for s in eval_seeds(trials)]
+    results = []
+    for task, seed in tqdm(jobs, desc="eval", disable=not progress):
+        r = rollout(model, task, all_tasks.index(task), seed, profile, dev, video)
+        frames = r.pop("_frames")
+        if video and frames:
+            write_video(run / "videos" / f"{task}-{seed}.mp4", frames)
+        results.append(r)
+    import mujoco
+
+    out = {
+        "policy": config["policy"]["name"],
+        "data": config["data"],
+        "profile": profile.name,
+        "config_hash": config_hash(config),
+        "train_steps": step,
+        "encoder": config.get("encoder"),
+        "versions": {
+            "stair_bench": __version__,
+            "torch": torch.__version__,
+            "mujoco": mujoco.__version__,
+            "python": platform.python_version(),
+        },
+        "trials": results,
+        "table": table(results),
+    }
+    path = run / "results.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(out, indent=2))
+    tmp.replace(path)
+    return path
+
+
+def table(results: list[dict]) -> dict:
+    """Success rates per task, per level and overall (paper Tables 2 and 3)."""
+
+    def rate(rows):
+        return {"success": float(np.mean([r["success"] for r in rows])) if rows else None, "trials": len(rows)}
+
+    return {
+        "per_task": {
+            t: rate([r for r in results if r["task"] == t]) for t in dict.fromkeys(r["task"] for r in results)
+        },
+        "per_level": {lv: rate([r for r in results if r["level"] == lv]) for lv in ("easy", "middle", "hard")},
+        "overall": rate(results),
+    }
+
+
+def format_table(res: dict) -> str:
+    t = res["table"]
+    lines = [f"{res['policy']} on {res['data']} ({res['profile']} profile, {res['train_steps']} steps)"]
+    for name, row in t["per_task"].items():
+        lines.append(f"  {name:16s} {row['success']:6.1%}  ({row['trials']} trials)")
+    for level, row in t["per_level"].items():
+        if row["trials"]:
+            lines.append(f"  {level:16s} {row['success']:6.1%}")
+    lines.append(f"  {'overall':16s} {t['overall']['success']:6.1%}")
+    return "\n".join(lines)

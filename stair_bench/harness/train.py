@@ -1,0 +1,178 @@
+"""`stair-bench train`: one multi-task policy on the six tasks' demos of one data condition.
+
+The run directory holds `config.json`, `log.jsonl` (step, loss, samples/s) and `checkpoint.pt`
+(model, optimiser, step, RNG states), written by rename every `checkpoint_every` steps, so an
+interrupted run resumes where its last checkpoint was and continues the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stair_bench.data.dataset import DemoDataset
+from stair_bench.demos.generate import generate, output_path
+from stair_bench.harness.config import config_hash, get_profile, load_preset, model_config
+from stair_bench.policy.models import BCPolicy, ChunkPolicy
+
+DATA_CONDITIONS = ("fluent", "deliberate")
+
+
+def task_names(tasks: list[str] | None = None) -> list[str]:
+    from stair_bench.tasks import get_task, paper_tasks
+
+    return [t.name for t in paper_tasks()] if not tasks else [get_task(t).name for t in tasks]
+
+
+def ensure_data(tasks: list[str], style: str, profile, out: Path) -> list[Path]:
+    """The demo files of a profile (generated when missing; completed when short)."""
+    return [
+        generate(t, style, profile.episodes, out=out, image_size=profile.image_size, progress=True)
+        if not _complete(output_path(out, t, style), profile.episodes)
+        else output_path(out, t, style)
+        for t in tasks
+    ]
+
+
+def _complete(path: Path, episodes: int) -> bool:
+    if not path.exists() or path.with_name(path.name + ".parts").exists():
+        return False
+    from stair_bench.data.reader import DemoFile
+
+    with DemoFile(path) as f:
+        return len(f) >= episodes
+
+
+def build_policy(preset: dict, cfg) -> torch.nn.Module:
+    return ChunkPolicy(cfg) if preset["model"] == "chunk" else BCPolicy(cfg)
+
+
+def pick_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+class _Batches:
+    """Endless shuffled batches, with the resample weights of the preset."""
+
+    def __init__(self, datasets: list[DemoDataset], preset: dict, batch_size: int, seed: int) -> None:
+        self.data = torch.utils.data.ConcatDataset(datasets)
+        self.task_of = np.concatenate([np.full(len(d), i) for i, d in enumerate(datasets)])
+        self.batch_size = batch_size
+        self.rng = np.random.default_rng(seed)
+        rs = preset.get("resample", {})
+        self.lam = float(rs.get("lambda", 1.0)) if rs.get("enabled") else None
+
+    def state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def restore(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+    def next(self, task_index: list[int]) -> dict[str, torch.Tensor]:
+        idx = self.rng.integers(0, len(self.data), self.batch_size)
+        items = [self.data[int(i)] for i in idx]
+        batch = {k: torch.stack([it[k] for it in items]) for k in ("images", "qpos", "actions", "action_mask")}
+        batch["task"] = torch.tensor([task_index[self.task_of[i]] for i in idx])
+        if self.lam is not None:  # paper Eq. 2: lambda inside the critical window, 1 elsewhere
+            batch["weight"] = 1.0 + (self.lam - 1.0) * torch.stack([it["key_weight"] for it in items])
+        return batch
+
+
+def train(
+    policy: str,
+    data: str,
+    tasks: list[str] | None = None,
+    profile: str = "smoke",
+    out: str | Path = "runs",
+    data_dir: str | Path = "data",
+    device: str = "auto",
+    seed: int = 0,
+    progress: bool = True,
+) -> Path:
+    """Train (or resume) a run; returns its directory."""
+    from tqdm import tqdm
+
+    from stair_bench.errors import ConfigError
+
+    if data not in DATA_CONDITIONS:
+        raise ConfigError(f"--data must be one of {list(DATA_CONDITIONS)}, got {data!r}")
+    preset, prof = load_preset(policy), get_profile(profile)
+    names = task_names(tasks)
+    all_tasks = task_names()
+    files = ensure_data(names, data, prof, Path(data_dir) / prof.name)
+    cfg = model_config(prof, n_tasks=len(all_tasks))
+    config = {
+        "policy": preset,
+        "data": data,
+        "tasks": names,
+        "profile": prof.name,
+        "model": cfg.__dict__,
+        "seed": seed,
+        "encoder": "cnn-groupnorm (from scratch)",
+    }
+    run = Path(out) / f"{policy}-{data}-{prof.name}-{config_hash(config)}"
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(config, indent=2))
+    dev = pick_device(device)
+    torch.manual_seed(seed)
+    model = build_policy(preset, cfg).to(dev)
+    radius = int(preset.get("resample", {}).get("radius", 3))
+    datasets = [DemoDataset(f, horizon=cfg.horizon, clip_offsets=(0,), key_window=radius) for f in files]
+    batches = _Batches(datasets, preset, prof.batch_size, seed)
+    actions = torch.from_numpy(np.concatenate([d["actions"] for ds in datasets for d in ds.demos]))
+    qpos = torch.from_numpy(np.concatenate([d["obs/qpos"] for ds in datasets for d in ds.demos]))
+    model.action_norm.fit(actions.to(dev))
+    model.qpos_norm.fit(qpos.to(dev))
+    opt = torch.optim.AdamW(model.parameters(), lr=prof.lr, weight_decay=1e-4)
+    step = 0
+    ckpt = run / "checkpoint.pt"
+    if ckpt.exists():
+        state = torch.load(ckpt, map_location=dev, weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        batches.restore(state["batches"])
+        torch.set_rng_state(state["torch_rng"])
+        step = state["step"]
+    task_index = [all_tasks.index(n) for n in names]
+    bar = tqdm(total=prof.steps, initial=step, desc=f"train {policy} on {data}", disable=not progress)
+    with open(run / "log.jsonl", "a") as log:
+        t0, n0 = time.perf_counter(), step
+        while step < prof.steps:
+            batch = {k: v.to(dev) for k, v in batches.next(task_index).items()}
+            loss = model.loss(batch)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            step += 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss.item():.4f}")
+            if step % 10 == 0 or step == prof.steps:
+                rate = (step - n0) * prof.batch_size / max(time.perf_counter() - t0, 1e-9)
+                log.write(json.dumps({"step": step, "loss": loss.item(), "samples_per_s": rate}) + "\n")
+                log.flush()
+            if step % prof.checkpoint_every == 0 or step == prof.steps:
+                _save(ckpt, model, opt, batches, step, config)
+    bar.close()
+    return run
+
+
+def _save(path: Path, model, opt, batches: _Batches, step: int, config: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    state = {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "batches": batches.state(),
+        "torch_rng": torch.get_rng_state(),
+        "step": step,
+        "config": config,
+    }
+    torch.save(state, tmp)
+    os.replace(tmp, path)

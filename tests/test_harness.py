@@ -1,0 +1,83 @@
+"""The train / evaluate harness on the smoke profile: resume, seeds, results.json."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from stair_bench.cli import main
+from stair_bench.demos.generate import MAX_ATTEMPTS, SEED_STRIDE, episode_seed
+from stair_bench.harness import train as train_mod
+from stair_bench.harness.config import PROFILES
+from stair_bench.harness.evaluate import eval_seeds
+
+TASKS = ["stack_bowls"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("data")
+
+
+def _params(run) -> dict[str, torch.Tensor]:
+    return torch.load(run / "checkpoint.pt", weights_only=False)["model"]
+
+
+def test_interrupted_training_resumes_the_same_run(tmp_path, data_dir, monkeypatch):
+    whole = train_mod.train("resample", "fluent", TASKS, "smoke", tmp_path / "a", data_dir, "cpu", progress=False)
+    real_save = train_mod._save
+
+    def save_then_stop(path, model, opt, batches, step, config):
+        real_save(path, model, opt, batches, step, config)
+        if step == 10:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "_save", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        train_mod.train("resample", "fluent", TASKS, "smoke", tmp_path / "b", data_dir, "cpu", progress=False)
+    monkeypatch.setattr(train_mod, "_save", real_save)
+    resumed = train_mod.train("resample", "fluent", TASKS, "smoke", tmp_path / "b", data_dir, "cpu", progress=False)
+    assert torch.load(resumed / "checkpoint.pt", weights_only=False)["step"] == PROFILES["smoke"].steps
+    a, b = _params(whole), _params(resumed)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    steps = [json.loads(line)["step"] for line in (resumed / "log.jsonl").read_text().splitlines()]
+    assert steps == sorted(steps) and steps[-1] == PROFILES["smoke"].steps
+
+
+def test_evaluation_seeds_are_disjoint_from_every_training_seed():
+    most = max(p.episodes for p in PROFILES.values())
+    train_seeds = {episode_seed(s, i, k) for s in range(10) for i in range(most) for k in range(MAX_ATTEMPTS)}
+    assert max(train_seeds) < MAX_ATTEMPTS * SEED_STRIDE + most + 10
+    assert not train_seeds & set(eval_seeds(max(p.trials for p in PROFILES.values())))
+
+
+def test_run_end_to_end_writes_results(tmp_path, data_dir, capsys):
+    argv = ["run", "--policy", "baseline", "--profile", "smoke", "--tasks", *TASKS]
+    assert main([*argv, "--out", str(tmp_path / "runs"), "--data-dir", str(data_dir), "--device", "cpu"]) == 0
+    (results,) = (tmp_path / "runs").glob("*/results.json")
+    res = json.loads(results.read_text())
+    assert res["policy"] == "baseline" and res["data"] == "fluent" and res["profile"] == "smoke"
+    assert res["encoder"] and res["config_hash"] and "torch" in res["versions"]
+    assert len(res["trials"]) == PROFILES["smoke"].trials * len(TASKS)
+    for trial in res["trials"]:
+        assert trial["task"] in TASKS and trial["level"] == "easy" and trial["seed"] >= 10**9
+        assert 0 < trial["steps"] <= PROFILES["smoke"].max_steps
+    assert res["table"]["overall"]["trials"] == len(res["trials"])
+    assert "overall" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--policy", "stairz"], "Unknown policy 'stairz'"),
+        (["--policy", "baseline", "--profile", "huge"], "Unknown profile 'huge'"),
+        (["--policy", "baseline", "--data", "slow"], "--data must be one of"),
+    ],
+)
+def test_bad_run_arguments_fail_in_one_line(argv, message, tmp_path, capsys):
+    assert main(["train", *argv, "--out", str(tmp_path), "--data-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err
