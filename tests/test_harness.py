@@ -54,12 +54,13 @@ def test_evaluation_seeds_are_disjoint_from_every_training_seed():
     assert not train_seeds & set(eval_seeds(max(p.trials for p in PROFILES.values())))
 
 
-def test_run_end_to_end_writes_results(tmp_path, data_dir, capsys):
-    argv = ["run", "--policy", "baseline", "--profile", "smoke", "--tasks", *TASKS]
+@pytest.mark.parametrize("policy", ["baseline", "stair"])
+def test_run_end_to_end_writes_results(policy, tmp_path, data_dir, capsys):
+    argv = ["run", "--policy", policy, "--profile", "smoke", "--tasks", *TASKS]
     assert main([*argv, "--out", str(tmp_path / "runs"), "--data-dir", str(data_dir), "--device", "cpu"]) == 0
     (results,) = (tmp_path / "runs").glob("*/results.json")
     res = json.loads(results.read_text())
-    assert res["policy"] == "baseline" and res["data"] == "fluent" and res["profile"] == "smoke"
+    assert res["policy"] == policy and res["data"] == "fluent" and res["profile"] == "smoke"
     assert res["encoder"] and res["config_hash"] and "torch" in res["versions"]
     assert len(res["trials"]) == PROFILES["smoke"].trials * len(TASKS)
     for trial in res["trials"]:
@@ -67,6 +68,8 @@ def test_run_end_to_end_writes_results(tmp_path, data_dir, capsys):
         assert 0 < trial["steps"] <= PROFILES["smoke"].max_steps
     assert res["table"]["overall"]["trials"] == len(res["trials"])
     assert "overall" in capsys.readouterr().out
+    if policy == "stair":
+        assert "AutoencoderKLWan" in res["encoder"]
 
 
 @pytest.mark.parametrize(

@@ -101,3 +101,37 @@ def test_policies_give_chunks_in_env_units_and_weighted_losses():
     assert weighted_mean(per, torch.tensor([1.0, 1.0, 0.0])) == 2.0
     assert weighted_mean(per, None) == 3.0
     assert weighted_mean(per, torch.tensor([4.0, 1.0, 1.0])) == torch.tensor((4 + 3 + 5) / 6.0)
+
+
+def test_stair_stage_two_trains_the_query_and_leaves_the_frozen_pathway_bit_identical():
+    from stair_bench.policy.models import ModelConfig
+    from stair_bench.policy.stair import StairPolicy
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(n_tasks=6, horizon=8, dim=32, cnn_width=8, queries=4, query_layers=1, expert_layers=1)
+    policy = StairPolicy(cfg)
+    batch = _batch()
+    batch["clip"] = torch.randint(0, 255, (3, 5, 3, 32, 32, 3), dtype=torch.uint8)  # (B, offsets, cams, H, W, 3)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-2)
+    vae_before = {k: v.clone() for k, v in policy.video.state_dict().items()}
+
+    def step():
+        loss = policy.loss(batch)
+        assert loss.ndim == 0 and torch.isfinite(loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    for _ in range(2):  # Stage I: the projector learns, the video encoder does not
+        step()
+    assert all(torch.equal(v, policy.video.state_dict()[k]) for k, v in vae_before.items())
+    policy.start_stage_two()
+    frozen = [{k: v.clone() for k, v in m.state_dict().items()} for m in policy.frozen_pathway()]
+    query_before = {k: v.clone() for k, v in policy.query.state_dict().items()}
+    for _ in range(3):
+        step()
+    for before, module in zip(frozen, policy.frozen_pathway(), strict=True):
+        assert all(torch.equal(v, module.state_dict()[k]) for k, v in before.items())
+    assert any(not torch.equal(v, policy.query.state_dict()[k]) for k, v in query_before.items())
+    chunk = policy.act({k: v for k, v in batch.items() if k != "clip"})  # inference: observation only
+    assert chunk.shape == (3, 8, 14)

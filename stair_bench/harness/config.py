@@ -33,6 +33,7 @@ class Profile:
     max_steps: int | None  # cap on the evaluation horizon (None: the task's own)
     model: dict = dataclasses.field(default_factory=dict)  # ModelConfig overrides
     checkpoint_every: int = 500
+    vae_steps: int = 500  # pre-training of the small video VAE (STAIR without Wan weights)
 
 
 PROFILES: dict[str, Profile] = {
@@ -41,7 +42,7 @@ PROFILES: dict[str, Profile] = {
         "smoke", episodes=1, image_size=32, steps=20, batch_size=8, lr=3e-4, trials=1, max_steps=40,
         model={"dim": 32, "cnn_width": 8, "queries": 4, "query_layers": 1, "expert_layers": 1, "horizon": 8,
                "flow_steps": 4},
-        checkpoint_every=10,
+        checkpoint_every=10, vae_steps=3,
     ),
     # The most informative study a 2-core machine finishes in about an hour per row.
     "cpu": Profile(
@@ -52,7 +53,7 @@ PROFILES: dict[str, Profile] = {
     "paper": Profile(
         "paper", episodes=100, image_size=128, steps=30000, batch_size=64, lr=1e-4, trials=15, max_steps=None,
         model={"dim": 256, "cnn_width": 64, "expert_layers": 6, "horizon": 16},
-        checkpoint_every=2000,
+        checkpoint_every=2000, vae_steps=5000,
     ),
 }  # fmt: skip
 
@@ -75,8 +76,8 @@ def load_preset(name: str) -> dict:
         raise UnknownNameError("policy", name, names)
     with open(path, "rb") as f:
         preset = tomllib.load(f)
-    if preset.get("model") not in ("chunk", "bc"):
-        raise ConfigError(f"{path}: model must be 'chunk' or 'bc', got {preset.get('model')!r}")
+    if preset.get("model") not in ("chunk", "bc", "stair"):
+        raise ConfigError(f"{path}: model must be 'chunk', 'bc' or 'stair', got {preset.get('model')!r}")
     preset["name"] = name
     return preset
 

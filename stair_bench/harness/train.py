@@ -49,7 +49,27 @@ def _complete(path: Path, episodes: int) -> bool:
 
 
 def build_policy(preset: dict, cfg) -> torch.nn.Module:
+    if preset["model"] == "stair":
+        from stair_bench.policy.stair import StairPolicy
+
+        st = preset.get("stair", {})
+        return StairPolicy(cfg, vae_path=st.get("vae_path") or None, lambda_dyn=float(st.get("lambda_dyn", 1.0)))
     return ChunkPolicy(cfg) if preset["model"] == "chunk" else BCPolicy(cfg)
+
+
+def encoder_name(preset: dict) -> str:
+    """Which encoders a run uses (recorded in every result)."""
+    name = "observation: CNN + GroupNorm per camera, from scratch"
+    if preset["model"] == "stair":
+        path = preset.get("stair", {}).get("vae_path")
+        name += "; video: " + (
+            f"Wan 2.1 VAE from {path}" if path else "small AutoencoderKLWan pre-trained on the demos"
+        )
+    return name
+
+
+def clip_offsets(preset: dict) -> tuple[int, ...]:
+    return tuple(preset.get("stair", {}).get("clip_offsets", (0,))) if preset["model"] == "stair" else (0,)
 
 
 def pick_device(device: str) -> torch.device:
@@ -62,6 +82,7 @@ class _Batches:
     """Endless shuffled batches, with the resample weights of the preset."""
 
     def __init__(self, datasets: list[DemoDataset], preset: dict, batch_size: int, seed: int) -> None:
+        self.clips = preset["model"] == "stair"
         self.data = torch.utils.data.ConcatDataset(datasets)
         self.task_of = np.concatenate([np.full(len(d), i) for i, d in enumerate(datasets)])
         self.batch_size = batch_size
@@ -78,7 +99,8 @@ class _Batches:
     def next(self, task_index: list[int]) -> dict[str, torch.Tensor]:
         idx = self.rng.integers(0, len(self.data), self.batch_size)
         items = [self.data[int(i)] for i in idx]
-        batch = {k: torch.stack([it[k] for it in items]) for k in ("images", "qpos", "actions", "action_mask")}
+        keys = ("images", "qpos", "actions", "action_mask", *(("clip",) if self.clips else ()))
+        batch = {k: torch.stack([it[k] for it in items]) for k in keys}
         batch["task"] = torch.tensor([task_index[self.task_of[i]] for i in idx])
         if self.lam is not None:  # paper Eq. 2: lambda inside the critical window, 1 elsewhere
             batch["weight"] = 1.0 + (self.lam - 1.0) * torch.stack([it["key_weight"] for it in items])
@@ -115,7 +137,7 @@ def train(
         "profile": prof.name,
         "model": cfg.__dict__,
         "seed": seed,
-        "encoder": "cnn-groupnorm (from scratch)",
+        "encoder": encoder_name(preset),
     }
     run = Path(out) / f"{policy}-{data}-{prof.name}-{config_hash(config)}"
     run.mkdir(parents=True, exist_ok=True)
@@ -124,7 +146,9 @@ def train(
     torch.manual_seed(seed)
     model = build_policy(preset, cfg).to(dev)
     radius = int(preset.get("resample", {}).get("radius", 3))
-    datasets = [DemoDataset(f, horizon=cfg.horizon, clip_offsets=(0,), key_window=radius) for f in files]
+    datasets = [
+        DemoDataset(f, horizon=cfg.horizon, clip_offsets=clip_offsets(preset), key_window=radius) for f in files
+    ]
     batches = _Batches(datasets, preset, prof.batch_size, seed)
     actions = torch.from_numpy(np.concatenate([d["actions"] for ds in datasets for d in ds.demos]))
     qpos = torch.from_numpy(np.concatenate([d["obs/qpos"] for ds in datasets for d in ds.demos]))
@@ -140,11 +164,16 @@ def train(
         batches.restore(state["batches"])
         torch.set_rng_state(state["torch_rng"])
         step = state["step"]
+    elif preset["model"] == "stair" and not preset.get("stair", {}).get("vae_path"):
+        pretrain_video_encoder(model, batches, prof.vae_steps, prof.lr * 3, progress)
+    stage_two_at = int(preset.get("stair", {}).get("stage1_fraction", 1.0) * prof.steps)
     task_index = [all_tasks.index(n) for n in names]
     bar = tqdm(total=prof.steps, initial=step, desc=f"train {policy} on {data}", disable=not progress)
     with open(run / "log.jsonl", "a") as log:
         t0, n0 = time.perf_counter(), step
         while step < prof.steps:
+            if preset["model"] == "stair" and step >= stage_two_at and model.stage == 1:
+                model.start_stage_two()
             batch = {k: v.to(dev) for k, v in batches.next(task_index).items()}
             loss = model.loss(batch)
             opt.zero_grad()
@@ -162,6 +191,24 @@ def train(
                 _save(ckpt, model, opt, batches, step, config)
     bar.close()
     return run
+
+
+def pretrain_video_encoder(model, batches: _Batches, steps: int, lr: float, progress: bool) -> None:
+    """Reconstruction pre-training of STAIR's small video VAE on the demo clips, then frozen."""
+    from tqdm import tqdm
+
+    vae = model.video
+    vae.vae.requires_grad_(True)
+    vae.vae.train()
+    opt = torch.optim.AdamW(vae.vae.parameters(), lr=lr)
+    device = next(model.parameters()).device
+    for _ in tqdm(range(steps), desc="pre-train video VAE", disable=not progress):
+        clip = batches.next([0] * len(batches.data.datasets))["clip"][:, :, 0].to(device)
+        loss = vae.reconstruction_loss(clip)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    vae.freeze()
 
 
 def _save(path: Path, model, opt, batches: _Batches, step: int, config: dict) -> None:
