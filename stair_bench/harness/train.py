@@ -32,11 +32,15 @@ def task_names(tasks: list[str] | None = None) -> list[str]:
 def ensure_data(tasks: list[str], style: str, profile, out: Path) -> list[Path]:
     """The demo files of a profile (generated when missing; completed when short)."""
     return [
-        generate(t, style, profile.episodes, out=out, image_size=profile.image_size, progress=True)
+        generate(t, style, profile.episodes, out=out, image_size=profile.image_size, workers=_workers(), progress=True)
         if not _complete(output_path(out, t, style), profile.episodes)
         else output_path(out, t, style)
         for t in tasks
     ]
+
+
+def _workers() -> int:
+    return max(1, min(4, os.cpu_count() or 1))
 
 
 def _complete(path: Path, episodes: int) -> bool:
