@@ -128,7 +128,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 def cmd_eval(args: argparse.Namespace) -> None:
     from stair_bench.harness.evaluate import evaluate, format_table
 
-    path = evaluate(args.checkpoint, args.trials, args.device, args.video)
+    path = evaluate(args.checkpoint, args.trials, args.device, args.video, workers=args.workers)
     print(format_table(json.loads(path.read_text())))
     print(f"wrote {path}")
 
@@ -213,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", type=int, help="per task (default: the profile's)")
     p.add_argument("--device", default="auto")
     p.add_argument("--video", action="store_true", help="also write an mp4 per trial")
+    p.add_argument("--workers", type=int, default=1, help="processes sharing the trials")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("run", help="generate the data if missing, train, evaluate, print the table")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -84,3 +85,29 @@ def test_bad_run_arguments_fail_in_one_line(argv, message, tmp_path, capsys):
     assert main(["train", *argv, "--out", str(tmp_path), "--data-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and message in err
+
+
+def test_resample_by_sampling_draws_critical_frames_lambda_times_as_often(data_dir):
+    from stair_bench.data.dataset import DemoDataset
+    from stair_bench.harness.config import get_profile
+    from stair_bench.harness.train import _Batches, ensure_data
+
+    (path,) = ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
+    ds = DemoDataset(path, horizon=8, clip_offsets=(0,), key_window=10)
+    preset = {"model": "chunk", "resample": {"enabled": True, "lambda": 4.0, "mode": "sampling"}}
+    batches = _Batches([ds], preset, batch_size=4000, seed=0)
+    window = np.concatenate([d["key_weight"] for d in ds.demos]).astype(bool)
+    idx = batches.rng.choice(len(ds), 200_000, p=batches.p)
+    per_frame_inside = np.isin(idx, np.flatnonzero(window)).mean() / window.sum()
+    per_frame_outside = np.isin(idx, np.flatnonzero(~window)).mean() / (~window).sum()
+    assert per_frame_inside / per_frame_outside == pytest.approx(4.0, rel=0.1)
+    assert "weight" not in batches.next([0])  # sampling replaces the loss weights
+
+
+def test_eval_with_workers_gives_the_same_trials(tmp_path, data_dir):
+    from stair_bench.harness.evaluate import evaluate
+
+    run = train_mod.train("bc", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    one = json.loads(evaluate(run, trials=2, device="cpu", progress=False).read_text())["trials"]
+    two = json.loads(evaluate(run, trials=2, device="cpu", progress=False, workers=2).read_text())["trials"]
+    assert one == two and len(one) == 2

@@ -74,28 +74,59 @@ def rollout(model, task: str, task_index: int, seed: int, profile: Profile, dev,
     return {"task": task, "level": env.task.level, "seed": seed, "success": success, "steps": steps, "_frames": frames}
 
 
+_LOADED: dict = {}
+
+
+def _trial(job: tuple) -> dict:
+    """One rollout (in this process or a worker: the checkpoint is loaded once per process)."""
+    from stair_bench.video import write_video
+
+    checkpoint, device, task, seed, video = job
+    if checkpoint not in _LOADED:
+        _LOADED[checkpoint] = load_checkpoint(checkpoint, device)
+    model, config, _, dev = _LOADED[checkpoint]
+    r = rollout(model, task, task_names().index(task), seed, get_profile(config["profile"]), dev, video)
+    frames = r.pop("_frames")
+    if video and frames:
+        run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
+        write_video(run / "videos" / f"{task}-{seed}.mp4", frames)
+    return r
+
+
 def evaluate(
-    checkpoint: str | Path, trials: int | None = None, device: str = "auto", video: bool = False, progress: bool = True
+    checkpoint: str | Path,
+    trials: int | None = None,
+    device: str = "auto",
+    video: bool = False,
+    progress: bool = True,
+    workers: int = 1,
 ) -> Path:
-    """Roll out a checkpoint on every task it was trained on; writes results.json beside it."""
+    """Roll out a checkpoint on every task it was trained on; writes results.json beside it.
+    `workers` processes share the trials (the results do not depend on how many)."""
+    import multiprocessing as mp
+
     from tqdm import tqdm
 
     from stair_bench import __version__
-    from stair_bench.video import write_video
 
-    model, config, step, dev = load_checkpoint(checkpoint, device)
+    _, config, step, _ = load_checkpoint(checkpoint, device)
     profile = get_profile(config["profile"])
     trials = profile.trials if trials is None else trials
-    all_tasks = task_names()
     run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
-    jobs = [(t, s) for t in config["tasks"] for s in eval_seeds(trials)]
+    jobs = [(str(checkpoint), device, t, s, video) for t in config["tasks"] for s in eval_seeds(trials)]
     results = []
-    for task, seed in tqdm(jobs, desc="eval", disable=not progress):
-        r = rollout(model, task, all_tasks.index(task), seed, profile, dev, video)
-        frames = r.pop("_frames")
-        if video and frames:
-            write_video(run / "videos" / f"{task}-{seed}.mp4", frames)
-        results.append(r)
+    with tqdm(total=len(jobs), desc="eval", disable=not progress) as bar:
+        if workers <= 1:
+            stream = map(_trial, jobs)
+        else:  # spawn: a forked child would inherit the parent's GL and torch state
+            pool = mp.get_context("spawn").Pool(workers)
+            stream = pool.imap(_trial, jobs)
+        for r in stream:
+            results.append(r)
+            bar.update(1)
+        if workers > 1:
+            pool.close()
+            pool.join()
     import mujoco
 
     out = {

@@ -17,6 +17,7 @@ import torch
 
 from stair_bench.data.dataset import DemoDataset
 from stair_bench.demos.generate import generate, output_path
+from stair_bench.errors import ConfigError
 from stair_bench.harness.config import config_hash, get_profile, load_preset, model_config
 from stair_bench.policy.models import BCPolicy, ChunkPolicy
 
@@ -92,7 +93,17 @@ class _Batches:
         self.batch_size = batch_size
         self.rng = np.random.default_rng(seed)
         rs = preset.get("resample", {})
-        self.lam = float(rs.get("lambda", 1.0)) if rs.get("enabled") else None
+        lam = float(rs.get("lambda", 1.0)) if rs.get("enabled") else None
+        mode = rs.get("mode", "loss")
+        if mode not in ("loss", "sampling"):
+            raise ConfigError(f"resample mode must be 'loss' or 'sampling', got {mode!r}")
+        # Eq. 2's weights either scale each sample's loss, or make samples that often drawn.
+        self.lam = lam if mode == "loss" else None
+        self.p = None
+        if lam is not None and mode == "sampling":
+            window = np.concatenate([d["key_weight"] for ds in datasets for d in ds.demos])
+            w = 1.0 + (lam - 1.0) * window
+            self.p = w / w.sum()
 
     def state(self) -> dict:
         return self.rng.bit_generator.state
@@ -101,7 +112,10 @@ class _Batches:
         self.rng.bit_generator.state = state
 
     def next(self, task_index: list[int]) -> dict[str, torch.Tensor]:
-        idx = self.rng.integers(0, len(self.data), self.batch_size)
+        if self.p is None:
+            idx = self.rng.integers(0, len(self.data), self.batch_size)
+        else:
+            idx = self.rng.choice(len(self.data), self.batch_size, p=self.p)
         items = [self.data[int(i)] for i in idx]
         keys = ("images", "qpos", "actions", "action_mask", *(("clip",) if self.clips else ()))
         batch = {k: torch.stack([it[k] for it in items]) for k in keys}
@@ -124,8 +138,6 @@ def train(
 ) -> Path:
     """Train (or resume) a run; returns its directory."""
     from tqdm import tqdm
-
-    from stair_bench.errors import ConfigError
 
     if data not in DATA_CONDITIONS:
         raise ConfigError(f"--data must be one of {list(DATA_CONDITIONS)}, got {data!r}")
