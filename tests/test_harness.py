@@ -111,3 +111,16 @@ def test_eval_with_workers_gives_the_same_trials(tmp_path, data_dir):
     one = json.loads(evaluate(run, trials=2, device="cpu", progress=False).read_text())["trials"]
     two = json.loads(evaluate(run, trials=2, device="cpu", progress=False, workers=2).read_text())["trials"]
     assert one == two and len(one) == 2
+
+
+def test_a_new_policy_is_a_preset_file_and_a_module(tmp_path, data_dir):
+    preset = tmp_path / "mean.toml"
+    preset.write_text('model = "tests.fixtures.mean_policy:MeanPolicy"\n')
+    assert main(["run", "--policy", str(preset), "--profile", "smoke", "--tasks", *TASKS, "--device", "cpu",
+                 "--out", str(tmp_path / "runs"), "--data-dir", str(data_dir)]) == 0  # fmt: skip
+    (results,) = (tmp_path / "runs").glob("mean-*/results.json")
+    assert json.loads(results.read_text())["policy"] == "mean"
+    bad = tmp_path / "bad.toml"
+    bad.write_text('model = "tests.fixtures.mean_policy:Nope"\n')
+    assert main(["train", "--policy", str(bad), "--profile", "smoke", "--tasks", *TASKS,
+                 "--out", str(tmp_path / "r2"), "--data-dir", str(data_dir)]) == 2  # fmt: skip

@@ -69,16 +69,23 @@ def presets_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "policies"
 
 
+BUILTIN_MODELS = ("chunk", "bc", "stair")
+
+
 def load_preset(name: str) -> dict:
-    path = presets_dir() / f"{name}.toml"
+    """A preset by name (`policies/<name>.toml`) or by path to a .toml file. Its `model` is a
+    built-in kind or "package.module:Class", a class taking (ModelConfig, preset) that offers
+    `loss(batch)` and `act(batch)`: a new policy needs no change to the harness."""
+    path = Path(name) if name.endswith(".toml") else presets_dir() / f"{name}.toml"
     if not path.exists():
         names = sorted(p.stem for p in presets_dir().glob("*.toml"))
         raise UnknownNameError("policy", name, names)
     with open(path, "rb") as f:
         preset = tomllib.load(f)
-    if preset.get("model") not in ("chunk", "bc", "stair"):
-        raise ConfigError(f"{path}: model must be 'chunk', 'bc' or 'stair', got {preset.get('model')!r}")
-    preset["name"] = name
+    model = preset.get("model")
+    if model not in BUILTIN_MODELS and not (isinstance(model, str) and ":" in model):
+        raise ConfigError(f"{path}: model must be one of {list(BUILTIN_MODELS)} or 'module:Class', got {model!r}")
+    preset["name"] = path.stem
     return preset
 
 

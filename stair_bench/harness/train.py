@@ -54,6 +54,14 @@ def _complete(path: Path, episodes: int) -> bool:
 
 
 def build_policy(preset: dict, cfg) -> torch.nn.Module:
+    if ":" in preset["model"]:  # a user's policy class, "package.module:Class"
+        import importlib
+
+        module, _, cls = preset["model"].partition(":")
+        try:
+            return getattr(importlib.import_module(module), cls)(cfg, preset)
+        except (ImportError, AttributeError) as e:
+            raise ConfigError(f"policy {preset['name']!r}: cannot load model {preset['model']!r} ({e})") from None
     if preset["model"] == "stair":
         from stair_bench.policy.stair import StairPolicy
 
@@ -155,7 +163,7 @@ def train(
         "seed": seed,
         "encoder": encoder_name(preset),
     }
-    run = Path(out) / f"{policy}-{data}-{prof.name}-{config_hash(config)}"
+    run = Path(out) / f"{preset['name']}-{data}-{prof.name}-{config_hash(config)}"
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(config, indent=2))
     dev = pick_device(device)
