@@ -135,3 +135,18 @@ def test_stair_stage_two_trains_the_query_and_leaves_the_frozen_pathway_bit_iden
     assert any(not torch.equal(v, policy.query.state_dict()[k]) for k, v in query_before.items())
     chunk = policy.act({k: v for k, v in batch.items() if k != "clip"})  # inference: observation only
     assert chunk.shape == (3, 8, 14)
+
+
+def test_stair_cached_latents_give_the_condition_of_the_clip():
+    from stair_bench.policy.models import ModelConfig
+    from stair_bench.policy.stair import StairPolicy
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(n_tasks=6, horizon=8, dim=32, cnn_width=8, queries=4, query_layers=1, expert_layers=1)
+    policy = StairPolicy(cfg)
+    clip = torch.randint(0, 255, (2, 5, 3, 32, 32, 3), dtype=torch.uint8)
+    direct = policy.dynamic_condition({"clip": clip})
+    latent = policy.video.encode(clip[:, :, 0]).to(torch.float16)
+    cached = policy.dynamic_condition({"latent": latent})
+    assert cached.shape == direct.shape == (2, 4, 32)
+    assert torch.allclose(cached, direct, atol=2e-2)

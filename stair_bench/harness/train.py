@@ -96,6 +96,7 @@ class _Batches:
 
     def __init__(self, datasets: list[DemoDataset], preset: dict, batch_size: int, seed: int) -> None:
         self.clips = preset["model"] == "stair"
+        self.latents: torch.Tensor | None = None  # cached VAE latents per sample (STAIR)
         self.data = torch.utils.data.ConcatDataset(datasets)
         self.task_of = np.concatenate([np.full(len(d), i) for i, d in enumerate(datasets)])
         self.batch_size = batch_size
@@ -125,8 +126,11 @@ class _Batches:
         else:
             idx = self.rng.choice(len(self.data), self.batch_size, p=self.p)
         items = [self.data[int(i)] for i in idx]
-        keys = ("images", "qpos", "actions", "action_mask", *(("clip",) if self.clips else ()))
+        clips = self.clips and self.latents is None
+        keys = ("images", "qpos", "actions", "action_mask", *(("clip",) if clips else ()))
         batch = {k: torch.stack([it[k] for it in items]) for k in keys}
+        if self.latents is not None:
+            batch["latent"] = self.latents[torch.from_numpy(np.asarray(idx))]
         batch["task"] = torch.tensor([task_index[self.task_of[i]] for i in idx])
         if self.lam is not None:  # paper Eq. 2: lambda inside the critical window, 1 elsewhere
             batch["weight"] = 1.0 + (self.lam - 1.0) * torch.stack([it["key_weight"] for it in items])
@@ -190,6 +194,8 @@ def train(
         step = state["step"]
     elif preset["model"] == "stair" and not preset.get("stair", {}).get("vae_path"):
         pretrain_video_encoder(model, batches, prof.vae_steps, prof.lr * 3, progress)
+    if preset["model"] == "stair" and preset.get("stair", {}).get("cache_latents"):
+        batches.latents = cache_latents(model, batches, progress)
     stage_two_at = int(preset.get("stair", {}).get("stage1_fraction", 1.0) * prof.steps)
     task_index = [all_tasks.index(n) for n in names]
     bar = tqdm(total=prof.steps, initial=step, desc=f"train {policy} on {data}", disable=not progress)
@@ -233,6 +239,21 @@ def pretrain_video_encoder(model, batches: _Batches, steps: int, lr: float, prog
         loss.backward()
         opt.step()
     vae.freeze()
+
+
+def cache_latents(model, batches: _Batches, progress: bool, chunk: int = 64) -> torch.Tensor:
+    """The frozen video encoder's latent of every sample's clip, once (float16): STAIR then
+    trains at the baseline's speed. Memory: samples x latent size (~220 MB for the cpu profile)."""
+    from tqdm import tqdm
+
+    device = next(model.parameters()).device
+    out = []
+    with torch.no_grad():
+        for start in tqdm(range(0, len(batches.data), chunk), desc="cache video latents", disable=not progress):
+            items = [batches.data[i] for i in range(start, min(start + chunk, len(batches.data)))]
+            clip = torch.stack([it["clip"] for it in items])[:, :, 0].to(device)
+            out.append(model.video.encode(clip).to(torch.float16).cpu())
+    return torch.cat(out).to(device)
 
 
 def _save(path: Path, model, opt, batches: _Batches, step: int, config: dict) -> None:

@@ -113,21 +113,25 @@ class StairPolicy(nn.Module):
         for module in self.frozen_pathway():
             module.requires_grad_(False)
 
-    def dynamic_condition(self, clip: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            latent = self.video.encode(clip)
+    def dynamic_condition(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """From the batch's cached VAE latents ("latent"), or by encoding the primary
+        camera's clip ("clip": (B, offsets, cams, H, W, 3)) with the frozen video encoder."""
+        if "latent" in batch:
+            latent = batch["latent"].float()
+        else:
+            with torch.no_grad():
+                latent = self.video.encode(batch["clip"][:, :, 0])
         return self.condition_mlp(self.projector(latent))
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
         actions = self.action_norm(batch["actions"])
-        clip = batch["clip"][:, :, 0]  # the primary camera's clip, (B, T, H, W, 3)
         if self.stage == 1:
-            cond = self.dynamic_condition(clip)
+            cond = self.dynamic_condition(batch)
             per_sample = self.flow.loss(self.expert, actions, torch.cat([tokens, cond], 1), batch.get("action_mask"))
             return weighted_mean(per_sample, batch.get("weight"))
         with torch.no_grad():
-            target = self.dynamic_condition(clip)
+            target = self.dynamic_condition(batch)
         predicted = self.query(tokens)
         dyn = (1 - F.cosine_similarity(predicted, target, dim=-1)).mean()
         per_sample = self.flow.loss(self.expert, actions, torch.cat([tokens, target], 1), batch.get("action_mask"))
