@@ -115,7 +115,8 @@ def pick(grip: Grip, tcp: np.ndarray, lift: float = 0.08, above: float = 0.06) -
 def insert(
     data,
     ins: Insertion,
-    achieved: np.ndarray,
+    grip: Grip,
+    fold: int | None = None,
     goal: np.ndarray | Callable[[], np.ndarray] | None = None,
     above: float = 0.03,
     speed: float = ALIGN_SPEED,
@@ -125,9 +126,11 @@ def insert(
     """Carry the held object over its goal, then the alignment: the final approach along
     `ins.approach` to the goal plus overshoot, tracking the object.
 
-    `achieved` is the grasp (TCP in object). `goal` is the held object's goal pose, or a
-    function that returns it from the scene as it is (a target that another arm holds moves):
-    it is read again before every alignment segment. The carry ends `above` [m] over the
+    `grip` is the grasp the plan made; the grasp actually achieved is measured now. `goal` is
+    the held object's goal pose (default `ins.goal`), or a function that returns it from the
+    scene as it is (a target that another arm holds moves): it is read again before every
+    alignment segment. For an object symmetric about its axis (`fold`-fold, 0: round) the goal
+    is turned about that axis to the yaw nearest the nominal grip (`about_axis`). The carry ends `above` [m] over the
     start of the approach. `speed` is the push's (a fluent expert's: tight fits need slower).
     `entry` [m] is how far from the goal the object first meets the target: the approach may
     come that close (plus a margin) before the push. Where the object stops short of the goal
@@ -135,7 +138,13 @@ def insert(
     least pause before the push, for the arm to line up on a tight fit.
     """
     side = ins.grip.side
-    target = goal if callable(goal) else (lambda: ins.goal if goal is None else goal)
+    achieved = held_tcp(data, grip)
+    given = goal if callable(goal) else (lambda: ins.goal if goal is None else goal)
+
+    def target() -> np.ndarray:
+        g = given()
+        return g if fold is None else about_axis(g, achieved, ins.grip.tcp_in_object, fold)
+
     held = dataclasses.replace(ins.grip, tcp_in_object=achieved)
     before = ins.start_distance if entry is None else min(entry + ENTRY_MARGIN, ins.start_distance)
     g = target()

@@ -232,9 +232,7 @@ class CoinIntoSafe(Task):
         # Straight down, the PiPER reaches only ~0.1 m up: carry just over the safe's lid.
         yield from plan.pick(grip, tcp, lift=0.07)
         ins = self.insertion(data)
-        achieved = plan.held_tcp(data, grip)
-        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
-        yield from plan.insert(data, ins, achieved, goal, above=0.005, speed=0.025, entry=INSERT_DEPTH, settle=0.3)
+        yield from plan.insert(data, ins, grip, fold=0, above=0.005, speed=0.025, entry=INSERT_DEPTH, settle=0.3)
         yield from plan.release(data, "right", [0.0, 0.0, 0.02])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:

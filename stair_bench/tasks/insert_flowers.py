@@ -201,10 +201,7 @@ class InsertFlowers(Task):
         tcp[:3, 3] = flower[:3, 3] + flower[:3, 2] * GRASP_ON_STEM
         grip = Grip("right", "flower", np.linalg.inv(flower) @ tcp, width=2 * STEM_R)
         yield from plan.pick(grip, tcp, lift=HOLDER_TOP + 0.03)
-        ins = self.insertion(data)
-        achieved = plan.held_tcp(data, grip)
-        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
-        yield from plan.insert(data, ins, achieved, goal, speed=0.1, entry=GOAL_DEPTH)
+        yield from plan.insert(data, self.insertion(data), grip, fold=0, speed=0.1, entry=GOAL_DEPTH)
         yield from plan.release(data, "right", [0.0, 0.0, 0.04])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:

@@ -225,12 +225,11 @@ class InsertPenCap(Task):
         grip = Grip("right", "cap", np.linalg.inv(cap) @ tcp, width=2 * (CAP_BORE + CAP_WALL))
         yield from plan.pick(grip, tcp, lift=0.06)
         ins = self.insertion(data)
-        achieved = plan.held_tcp(data, grip)
 
         def goal() -> np.ndarray:  # the pen sways a little in the left hand: follow it
-            return plan.about_axis(self.insertion(data).goal, achieved, ins.grip.tcp_in_object, fold=0)
+            return self.insertion(data).goal
 
-        yield from plan.insert(data, ins, achieved, goal, above=0.01, entry=GOAL_OVERLAP)
+        yield from plan.insert(data, ins, grip, fold=0, goal=goal, above=0.01, entry=GOAL_OVERLAP)
         yield from plan.release(data, "right", -0.04 * ins.approach)
 
     def construct(self, data: mujoco.MjData, state: str) -> None:

@@ -364,7 +364,7 @@ class OpenLock(Task):
         ins = self.insertion(data)
         achieved = plan.held_tcp(data, grip)
         goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=2)
-        yield from plan.insert(data, ins, achieved, goal, above=0.0, speed=0.05, entry=BLADE_LEN, settle=0.3)
+        yield from plan.insert(data, ins, grip, goal=goal, above=0.0, speed=0.05, entry=BLADE_LEN, settle=0.3)
         turned = goal.copy()
         turned[:3, :3] = goal[:3, :3] @ yaw_matrix(np.pi / 2)
         turned[:3, 3] += goal[:3, 2] * -ins.overshoot

@@ -184,10 +184,7 @@ class StackBowls(Task):
         small_xy = data.xpos[self._small, :2].copy()
         grip = _rim_grip(SMALL, small_xy)
         yield from plan.pick(grip, pose_matrix([*small_xy, 0.0], [1, 0, 0, 0]) @ grip.tcp_in_object)
-        ins = self.insertion(data)
-        achieved = plan.held_tcp(data, grip)
-        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=0)
-        yield from plan.insert(data, ins, achieved, goal, speed=0.06, entry=0.01)
+        yield from plan.insert(data, self.insertion(data), grip, fold=0, speed=0.06, entry=0.01)
         yield from plan.release(data, "right", [0.0, 0.0, 0.05])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:

@@ -213,10 +213,7 @@ class StackLego(Task):
         brick = body_pose(data, self._brick)
         grip = _face_grip(brick)
         yield from plan.pick(grip, brick @ grip.tcp_in_object)
-        ins = self.insertion(data)
-        achieved = plan.held_tcp(data, grip)
-        goal = plan.about_axis(ins.goal, achieved, ins.grip.tcp_in_object, fold=4)
-        yield from plan.insert(data, ins, achieved, goal, speed=0.04, entry=STUD_H)
+        yield from plan.insert(data, self.insertion(data), grip, fold=4, speed=0.04, entry=STUD_H)
         yield from plan.release(data, "right", [0.0, 0.0, 0.05])
 
     def construct(self, data: mujoco.MjData, state: str) -> None:
