@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from stair_bench.demos.ik import DualArmIK
 from stair_bench.robot import ARM_JOINT_INDEX, ARM_SIDES, GRIPPER_INDEX, arm_joints, with_arm_joints
-from stair_bench.tasks.base import CONTROL_HZ, Grip, body_pose, matrix_quat
+from stair_bench.tasks.base import CONTROL_HZ, Grip, body_pose, frame_pose, matrix_quat
 
 SIDE_INDEX = {side: i for i, side in enumerate(ARM_SIDES)}
 
@@ -53,7 +53,7 @@ class TcpServo:
         self.ik = DualArmIK() if ik is None else ik
         self.action = env.unwrapped.data.ctrl[env.unwrapped.robot.actuator_ids].copy()
         self.ik.set_joints(arm_joints(self.action))
-        self.commanded = {side: self._pose(*self.ik.tcp_pose(side)) for side in ARM_SIDES}
+        self.commanded = {side: self._ik_tcp(side) for side in ARM_SIDES}
         self._reset_correction()
         # Velocity feedforward: a position servo kp (q* - q) - kv qdot tracks a ramp kv / kp
         # seconds behind, so each joint target is led by that much of its IK velocity.
@@ -63,6 +63,11 @@ class TcpServo:
         self._joints = self.ik.joints.copy()
         #: Called as on_step(action, env.step's result) after every control step (recording).
         self.on_step = None
+
+    def _ik_tcp(self, side: str) -> np.ndarray:
+        """(4, 4) TCP pose of the IK's current configuration."""
+        pos, rot = self.ik.tcp_pose(side)
+        return frame_pose(rot, pos)
 
     def _reset_correction(self) -> None:
         self.correction = {side: (np.zeros(3), np.zeros(3)) for side in ARM_SIDES}
@@ -114,17 +119,11 @@ class TcpServo:
         else:
             self.ik.set_target(side, pose[:3, 3], pose[:3, :3])
 
-    @staticmethod
-    def _pose(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
-        t = np.eye(4)
-        t[:3, :3], t[:3, 3] = rot, pos
-        return t
-
     def sync(self) -> None:
         """Adopt the env's current actuator targets as the commanded state."""
         self.action = self.env.unwrapped.data.ctrl[self.env.unwrapped.robot.actuator_ids].copy()
         self.ik.set_joints(arm_joints(self.action))
-        self.commanded = {side: self._pose(*self.ik.tcp_pose(side)) for side in ARM_SIDES}
+        self.commanded = {side: self._ik_tcp(side) for side in ARM_SIDES}
         self._joints = self.ik.joints.copy()
         self._reset_correction()
 
@@ -203,5 +202,5 @@ class TcpServo:
         mujoco.mj_forward(env.model, data)
         self.ik.set_joints(arm_joints(self.action))
         self._joints = self.ik.joints.copy()
-        self.commanded[grip.side] = self._pose(*self.ik.tcp_pose(grip.side))
+        self.commanded[grip.side] = self._ik_tcp(grip.side)
         self.correction[grip.side] = (np.zeros(3), np.zeros(3))

@@ -222,6 +222,19 @@ def pose_matrix(pos, quat) -> np.ndarray:
     return t
 
 
+def frame_pose(rot: np.ndarray, pos) -> np.ndarray:
+    """(4, 4) homogeneous transform from a 3x3 rotation and a position."""
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = rot, pos
+    return t
+
+
+def z_angle(data: mujoco.MjData, body_a: int, body_b: int) -> float:
+    """Angle [rad] between two bodies' z axes (how far a part is off its target's axis)."""
+    a, b = data.xmat[body_a].reshape(3, 3)[:, 2], data.xmat[body_b].reshape(3, 3)[:, 2]
+    return float(np.arccos(np.clip(a @ b, -1, 1)))
+
+
 def matrix_quat(rot: np.ndarray) -> np.ndarray:
     """(w, x, y, z) quaternion of a 3x3 rotation matrix."""
     q = np.zeros(4)

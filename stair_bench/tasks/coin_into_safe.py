@@ -44,6 +44,7 @@ from stair_bench.tasks.base import (
     Insertion,
     Task,
     body_pose,
+    frame_pose,
     pose_matrix,
     tilted_down,
     yaw_quat,
@@ -225,9 +226,8 @@ class CoinIntoSafe(Task):
         slot, lower it in past the lid and let go."""
         coin = body_pose(data, self._coin)
         normal = coin[:3, 2]
-        tcp = np.eye(4)
-        tcp[:3, :3] = tilted_down(float(np.arctan2(normal[1], normal[0])) - np.pi / 2, pitch=0.0)
-        tcp[:3, 3] = coin[:3, 3] + np.array([0, 0, GRASP_ABOVE_CENTRE])
+        down = tilted_down(float(np.arctan2(normal[1], normal[0])) - np.pi / 2, pitch=0.0)
+        tcp = frame_pose(down, coin[:3, 3] + np.array([0, 0, GRASP_ABOVE_CENTRE]))
         grip = Grip("right", "coin", np.linalg.inv(coin) @ tcp, width=2 * COIN_HALF)
         # Straight down, the PiPER reaches only ~0.1 m up: carry just over the safe's lid.
         yield from plan.pick(grip, tcp, lift=0.07)

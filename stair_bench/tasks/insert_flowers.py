@@ -42,10 +42,12 @@ from stair_bench.tasks.base import (
     Task,
     axis_frame,
     body_pose,
+    frame_pose,
     heading_from_base,
     pose_matrix,
     tilted_down,
     yaw_quat,
+    z_angle,
 )
 from stair_bench.tasks.objects import CERAMIC, PLANT, Material, Part
 
@@ -130,8 +132,7 @@ class InsertFlowers(Task):
         return frame.T @ (data.xpos[self._flower] - self._neck_top(data))
 
     def _tilt(self, data: mujoco.MjData) -> float:
-        a, b = data.xmat[self._vase].reshape(3, 3)[:, 2], data.xmat[self._flower].reshape(3, 3)[:, 2]
-        return float(np.arccos(np.clip(a @ b, -1, 1)))
+        return z_angle(data, self._vase, self._flower)
 
     def _through_bore(self, data: mujoco.MjData) -> bool:
         """The stem axis crosses the neck's top plane inside the bore."""
@@ -196,9 +197,9 @@ class InsertFlowers(Task):
     def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
         """Pinch the stem, draw the flower up out of its holder, thread it into the neck, let go."""
         flower = body_pose(data, self._flower)
-        tcp = np.eye(4)
-        tcp[:3, :3] = tilted_down(heading_from_base("right", flower[:2, 3]))
-        tcp[:3, 3] = flower[:3, 3] + flower[:3, 2] * GRASP_ON_STEM
+        tcp = frame_pose(
+            tilted_down(heading_from_base("right", flower[:2, 3])), flower[:3, 3] + flower[:3, 2] * GRASP_ON_STEM
+        )
         grip = Grip("right", "flower", np.linalg.inv(flower) @ tcp, width=2 * STEM_R)
         yield from plan.pick(grip, tcp, lift=HOLDER_TOP + 0.03)
         yield from plan.insert(data, self.insertion(data), grip, fold=0, speed=0.1, entry=GOAL_DEPTH)

@@ -43,10 +43,12 @@ from stair_bench.tasks.base import (
     Task,
     axis_frame,
     body_pose,
+    frame_pose,
     heading_from_base,
     pose_matrix,
     tilted_down,
     yaw_quat,
+    z_angle,
 )
 from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
 
@@ -129,8 +131,7 @@ class InsertPenCap(Task):
         return axis_frame(axis).T @ (data.xpos[self._cap] - tip)
 
     def _axis_angle(self, data: mujoco.MjData) -> float:
-        a, b = data.xmat[self._pen].reshape(3, 3)[:, 2], data.xmat[self._cap].reshape(3, 3)[:, 2]
-        return float(np.arccos(np.clip(a @ b, -1, 1)))
+        return z_angle(data, self._pen, self._cap)
 
     def _overlap(self, data: mujoco.MjData) -> float:
         """How far the pen reaches into the bore [m]; 0 unless the mouth is around the pen."""
@@ -207,9 +208,7 @@ class InsertPenCap(Task):
         """Left: draw the pen up out of its cup and hold it upright at MEET. Right: pick the
         cap, bring it over the pen's end, push it on, let go."""
         pen = body_pose(data, self._pen)
-        tcp = np.eye(4)
-        tcp[:3, :3] = tilted_down(heading_from_base("left", pen[:2, 3]))
-        tcp[:3, 3] = pen[:3, 3] + pen[:3, 2] * PEN_GRASP
+        tcp = frame_pose(tilted_down(heading_from_base("left", pen[:2, 3])), pen[:3, 3] + pen[:3, 2] * PEN_GRASP)
         grip = Grip("left", "pen", np.linalg.inv(pen) @ tcp, width=2 * PEN_R)
         yield from plan.pick(grip, tcp, lift=CUP_TOP + 0.04)
         achieved = plan.held_tcp(data, grip)
@@ -219,9 +218,7 @@ class InsertPenCap(Task):
         yield Segment("present pen", "transport", {"left": meet @ achieved}, track=held, pause=0.2)
 
         cap = body_pose(data, self._cap)
-        tcp = np.eye(4)
-        tcp[:3, :3] = tilted_down(heading_from_base("right", cap[:2, 3]))
-        tcp[:3, 3] = cap[:3, 3] + cap[:3, 2] * CAP_GRASP
+        tcp = frame_pose(tilted_down(heading_from_base("right", cap[:2, 3])), cap[:3, 3] + cap[:3, 2] * CAP_GRASP)
         grip = Grip("right", "cap", np.linalg.inv(cap) @ tcp, width=2 * (CAP_BORE + CAP_WALL))
         yield from plan.pick(grip, tcp, lift=0.06)
         ins = self.insertion(data)

@@ -50,6 +50,7 @@ from stair_bench.tasks.base import (
     Insertion,
     Task,
     body_pose,
+    frame_pose,
     heading_from_base,
     pose_matrix,
     tilted_down,
@@ -355,9 +356,8 @@ class OpenLock(Task):
         yield from plan.grasp(support, body_pose(data, self._lock) @ support.tcp_in_object)
         key = body_pose(data, self._key)
         across = key[:3, 0]
-        tcp = np.eye(4)
-        tcp[:3, :3] = tilted_down(float(np.arctan2(across[1], across[0])) - np.pi / 2, pitch=0.0)
-        tcp[:3, 3] = key[:3, 3] + key[:3, 2] * KEY_GRASP
+        down = tilted_down(float(np.arctan2(across[1], across[0])) - np.pi / 2, pitch=0.0)
+        tcp = frame_pose(down, key[:3, 3] + key[:3, 2] * KEY_GRASP)
         grip = Grip("right", "key", np.linalg.inv(key) @ tcp, width=2 * BOW[0])
         # Straight down the PiPER reaches only ~0.1 m up: lift just clear of the lock's top.
         yield from plan.pick(grip, tcp, lift=0.062)

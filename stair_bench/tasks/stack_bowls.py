@@ -45,6 +45,7 @@ from stair_bench.tasks.base import (
     tilt_angle,
     tilted_down,
     yaw_quat,
+    z_angle,
 )
 from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
 
@@ -121,8 +122,7 @@ class StackBowls(Task):
         return frame.T @ (data.xpos[self._small] - self._goal_pos(data))
 
     def _relative_tilt(self, data: mujoco.MjData) -> float:
-        a, b = data.xmat[self._large].reshape(3, 3)[:, 2], data.xmat[self._small].reshape(3, 3)[:, 2]
-        return float(np.arccos(np.clip(a @ b, -1, 1)))
+        return z_angle(data, self._large, self._small)
 
     def _placed(self, data: mujoco.MjData) -> bool:
         d = self._offset(data)
