@@ -128,17 +128,20 @@ def cmd_train(args: argparse.Namespace) -> None:
 def cmd_eval(args: argparse.Namespace) -> None:
     from stair_bench.harness.evaluate import evaluate, format_table
 
-    path = evaluate(args.checkpoint, args.trials, args.device, args.video, workers=args.workers)
+    path = evaluate(
+        args.checkpoint, args.trials, args.device, args.video, workers=args.workers, execution=args.execution
+    )
     print(format_table(json.loads(path.read_text())))
     print(f"wrote {path}")
 
 
 def cmd_run(args: argparse.Namespace) -> None:
     from stair_bench.harness.evaluate import evaluate, format_table
-    from stair_bench.harness.train import train
+    from stair_bench.harness.train import default_workers, train
 
     run = train(args.policy, args.data, args.tasks, args.profile, args.out, args.data_dir, args.device, args.seed)
-    path = evaluate(run, None, args.device)
+    # one rollout per core (each with one torch thread); the trials do not depend on it
+    path = evaluate(run, None, args.device, workers=1 if args.profile == "smoke" else default_workers())
     print(format_table(json.loads(path.read_text())))
     print(f"wrote {path}")
 
@@ -214,6 +217,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     p.add_argument("--video", action="store_true", help="also write an mp4 per trial")
     p.add_argument("--workers", type=int, default=1, help="processes sharing the trials")
+    p.add_argument(
+        "--execution",
+        default="receding",
+        help="receding (execute half of each chunk, replan) or ensemble (ACT-style temporal ensembling)",
+    )
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("run", help="generate the data if missing, train, evaluate, print the table")

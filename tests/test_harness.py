@@ -124,3 +124,21 @@ def test_a_new_policy_is_a_preset_file_and_a_module(tmp_path, data_dir):
     bad.write_text('model = "tests.fixtures.mean_policy:Nope"\n')
     assert main(["train", "--policy", str(bad), "--profile", "smoke", "--tasks", *TASKS,
                  "--out", str(tmp_path / "r2"), "--data-dir", str(data_dir)]) == 2  # fmt: skip
+
+
+def test_eval_with_temporal_ensembling_records_its_execution(tmp_path, data_dir):
+    from stair_bench.harness.evaluate import evaluate
+
+    run = train_mod.train("bc", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    res = json.loads(evaluate(run, trials=1, device="cpu", progress=False, execution="ensemble").read_text())
+    assert res["execution"] == "ensemble" and res["trials"][0]["steps"] > 0
+    assert main(["eval", str(run), "--execution", "chunky", "--device", "cpu"]) == 2
+
+
+def test_training_images_are_decoded_into_memory_only_when_they_fit(data_dir):
+    from stair_bench.harness.config import get_profile
+    from stair_bench.harness.train import ensure_data, fits_in_memory
+
+    files = ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
+    assert fits_in_memory(files, 32)
+    assert not fits_in_memory(files, 32, share=1e-12)

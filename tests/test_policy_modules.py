@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
+
+import numpy as np
+import pytest
 import torch
 
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
@@ -89,7 +93,7 @@ def test_policies_give_chunks_in_env_units_and_weighted_losses():
     batch = _batch()
     for cls in (ChunkPolicy, BCPolicy):
         policy = cls(cfg)
-        policy.action_norm.fit(batch["actions"] * 0.01 + 0.3)  # stats of data far from N(0, 1)
+        policy.action_norm.fit(batch["actions"] * 0.01 + 0.3, batch["qpos"])  # stats of data far from N(0, 1)
         loss = policy.loss(batch)
         assert loss.ndim == 0 and torch.isfinite(loss)
         chunk = policy.act(batch)
@@ -150,3 +154,44 @@ def test_stair_cached_latents_give_the_condition_of_the_clip():
     cached = policy.dynamic_condition({"latent": latent})
     assert cached.shape == direct.shape == (2, 4, 32)
     assert torch.allclose(cached, direct, atol=2e-2)
+
+
+def test_relative_action_codec_round_trips_and_shrinks_the_targets():
+    from stair_bench.policy.models import ActionCodec
+
+    torch.manual_seed(0)
+    qpos = torch.rand(64, 14) * 2 - 1  # start states spread over the workspace
+    chunks = qpos[:, None] + 0.01 * torch.randn(64, 8, 14).cumsum(1)  # small motions from there
+    for relative in (True, False):
+        codec = ActionCodec(14, relative).fit(chunks, qpos)
+        x = codec.encode(chunks, qpos)
+        assert x.shape == chunks.shape
+        assert torch.allclose(codec.decode(x, qpos), chunks, atol=1e-5)
+        assert torch.allclose(x.reshape(-1, 14).std(0), torch.ones(14), atol=0.05)  # standardised
+    absolute = ActionCodec(14, relative=False).fit(chunks, qpos).norm.std
+    offsets = ActionCodec(14, relative=True).fit(chunks, qpos).norm.std
+    assert (offsets < absolute / 10).all()  # what a unit of the network's output means shrinks
+
+
+def test_temporal_ensemble_weights_the_oldest_prediction_most():
+    from stair_bench.harness.evaluate import ENSEMBLE_DECAY, TemporalEnsemble
+
+    ens = TemporalEnsemble()
+    ens.add(0, np.zeros((4, 2)))
+    assert np.array_equal(ens.action(0), np.zeros(2))
+    ens.add(1, np.ones((4, 2)))
+    w = np.exp(-ENSEMBLE_DECAY * np.arange(2))
+    assert np.allclose(ens.action(1), w[1] / w.sum())  # oldest (0) weighted w[0], newest (1) w[1]
+    for step in range(2, 6):
+        ens.add(step, np.full((4, 2), float(step)))
+    assert {s for s, _ in ens.chunks} == {2, 3, 4, 5}  # chunks that no longer cover the step are dropped
+    assert len(ens.chunks) == 4
+
+
+def test_learning_rate_warms_up_then_decays_to_a_tenth():
+    from stair_bench.harness.train import learning_rate
+
+    rates = [learning_rate(s, 1000, 1e-3) for s in range(1000)]
+    assert rates[0] < rates[19] == pytest.approx(1e-3)
+    assert all(a >= b for a, b in itertools.pairwise(rates[20:]))
+    assert rates[-1] == pytest.approx(1e-4, rel=0.01)

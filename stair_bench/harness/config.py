@@ -34,6 +34,7 @@ class Profile:
     model: dict = dataclasses.field(default_factory=dict)  # ModelConfig overrides
     checkpoint_every: int = 500
     vae_steps: int = 500  # pre-training of the small video VAE (STAIR without Wan weights)
+    vae_batch: int = 16
 
 
 PROFILES: dict[str, Profile] = {
@@ -46,14 +47,15 @@ PROFILES: dict[str, Profile] = {
     ),
     # The most informative study a 2-core machine finishes in about an hour per row.
     "cpu": Profile(
-        "cpu", episodes=10, image_size=64, steps=4000, batch_size=32, lr=3e-4, trials=5, max_steps=None,
-        model={"dim": 128, "cnn_width": 32, "expert_layers": 4, "horizon": 16},
+        "cpu", episodes=10, image_size=64, steps=6000, batch_size=32, lr=3e-4, trials=5, max_steps=None,
+        model={"dim": 128, "cnn_width": 32, "expert_layers": 4, "horizon": 16, "vae_base_dim": 8, "video_size": 32},
+        vae_steps=300, vae_batch=16,
     ),
     # The paper's protocol: 100 demos per task, 15 trials per task; for a GPU.
     "paper": Profile(
         "paper", episodes=100, image_size=128, steps=30000, batch_size=64, lr=1e-4, trials=15, max_steps=None,
         model={"dim": 256, "cnn_width": 64, "expert_layers": 6, "horizon": 16},
-        checkpoint_every=2000, vae_steps=5000,
+        checkpoint_every=2000, vae_steps=5000, vae_batch=32,
     ),
 }  # fmt: skip
 

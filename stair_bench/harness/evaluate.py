@@ -2,9 +2,14 @@
 
 Evaluation seeds are `EVAL_SEED_BASE + trial`, far above every seed a generator can draw
 (slot + retry * 10^6 < 10^8), so no evaluation scene was ever a training scene. A trial
-succeeds if the task reports success at any step before the horizon. Execution is receding
-horizon: the first half of each predicted chunk is executed, then the policy replans from the
-new observation.
+succeeds if the task reports success at any step before the horizon.
+
+Execution (`execution`):
+* "receding" (default): the first half of each predicted chunk is executed, then the policy
+  replans from the new observation (one inference per H/2 steps).
+* "ensemble": ACT-style temporal ensembling: a chunk is predicted at every step and the action
+  executed is the weighted mean of every chunk's prediction for that step, the oldest weighted
+  most (w_i = exp(-m i), i = 0 for the oldest); smoother, H/2 times more inference.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import numpy as np
 import torch
 
 from stair_bench.env import StairBenchEnv
+from stair_bench.errors import ConfigError
 from stair_bench.harness.config import Profile, config_hash, get_profile
 from stair_bench.harness.train import build_policy, pick_device, task_names
 from stair_bench.policy.models import ModelConfig
@@ -30,8 +36,6 @@ def eval_seeds(trials: int) -> list[int]:
 
 
 def load_checkpoint(path: str | Path, device: str = "auto"):
-    from stair_bench.errors import ConfigError
-
     path = Path(path)
     ckpt = path / "checkpoint.pt" if path.is_dir() else path
     if not ckpt.exists():
@@ -45,31 +49,64 @@ def load_checkpoint(path: str | Path, device: str = "auto"):
     return model, config, state["step"], dev
 
 
-def rollout(model, task: str, task_index: int, seed: int, profile: Profile, dev, video: bool = False) -> dict:
+EXECUTIONS = ("receding", "ensemble")
+ENSEMBLE_DECAY = 0.1  # m in w_i = exp(-m i)
+
+
+class TemporalEnsemble:
+    """The running weighted mean of every predicted chunk's action for the current step."""
+
+    def __init__(self, decay: float = ENSEMBLE_DECAY) -> None:
+        self.decay = decay
+        self.chunks: list[tuple[int, np.ndarray]] = []  # (step predicted at, chunk (H, D))
+
+    def add(self, step: int, chunk: np.ndarray) -> None:
+        self.chunks = [(s, c) for s, c in self.chunks if step - s < len(c)] + [(step, chunk)]
+
+    def action(self, step: int) -> np.ndarray:
+        preds = np.stack([c[step - s] for s, c in self.chunks])  # oldest first
+        w = np.exp(-self.decay * np.arange(len(preds)))
+        return (w[:, None] * preds).sum(0) / w.sum()
+
+
+def rollout(
+    model,
+    task: str,
+    task_index: int,
+    seed: int,
+    profile: Profile,
+    dev,
+    video: bool = False,
+    execution: str = "receding",
+) -> dict:
     env = StairBenchEnv(task, obs_mode="rgb", image_size=profile.image_size, render_mode="rgb_array" if video else None)
     obs, _ = env.reset(seed=seed)
     horizon = (
         env.task.max_episode_steps if profile.max_steps is None else min(profile.max_steps, env.task.max_episode_steps)
     )
-    execute = max(1, model.cfg.horizon // 2)
-    success, steps, frames = False, 0, []
+    if execution not in EXECUTIONS:
+        raise ConfigError(f"execution must be one of {list(EXECUTIONS)}, got {execution!r}")
+    replan = max(1, model.cfg.horizon // 2) if execution == "receding" else 1
+    ensemble = TemporalEnsemble()
+    success, steps, frames, queue = False, 0, [], []
     generator = torch.Generator(device=dev).manual_seed(seed)
-    while steps < horizon and not success:
-        batch = {
-            "images": torch.from_numpy(np.stack([obs[f"{c}_image"] for c in CAMERAS]))[None].to(dev),
-            "qpos": torch.from_numpy(obs["qpos"])[None].to(dev),
-            "task": torch.tensor([task_index], device=dev),
-        }
-        chunk = model.act(batch, generator=generator)[0].cpu().numpy()
-        for action in chunk[:execute]:
-            obs, _, terminated, _, info = env.step(action.astype(np.float32))
-            steps += 1
-            if video:
-                frames.append(env.render())
-            if info["is_success"]:
-                success = True
-            if terminated or success or steps >= horizon:
-                break
+    terminated = False
+    while steps < horizon and not success and not terminated:
+        if steps % replan == 0:
+            batch = {
+                "images": torch.from_numpy(np.stack([obs[f"{c}_image"] for c in CAMERAS]))[None].to(dev),
+                "qpos": torch.from_numpy(obs["qpos"])[None].to(dev),
+                "task": torch.tensor([task_index], device=dev),
+            }
+            chunk = model.act(batch, generator=generator)[0].cpu().numpy()
+            ensemble.add(steps, chunk)
+            queue = list(chunk[:replan])
+        action = ensemble.action(steps) if execution == "ensemble" else queue.pop(0)
+        obs, _, terminated, _, info = env.step(action.astype(np.float32))
+        steps += 1
+        if video:
+            frames.append(env.render())
+        success = bool(info["is_success"])
     env.close()
     return {"task": task, "level": env.task.level, "seed": seed, "success": success, "steps": steps, "_frames": frames}
 
@@ -81,11 +118,11 @@ def _trial(job: tuple) -> dict:
     """One rollout (in this process or a worker: the checkpoint is loaded once per process)."""
     from stair_bench.video import write_video
 
-    checkpoint, device, task, seed, video = job
+    checkpoint, device, task, seed, video, execution = job
     if checkpoint not in _LOADED:
         _LOADED[checkpoint] = load_checkpoint(checkpoint, device)
     model, config, _, dev = _LOADED[checkpoint]
-    r = rollout(model, task, task_names().index(task), seed, get_profile(config["profile"]), dev, video)
+    r = rollout(model, task, task_names().index(task), seed, get_profile(config["profile"]), dev, video, execution)
     frames = r.pop("_frames")
     if video and frames:
         run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
@@ -100,6 +137,7 @@ def evaluate(
     video: bool = False,
     progress: bool = True,
     workers: int = 1,
+    execution: str = "receding",
 ) -> Path:
     """Roll out a checkpoint on every task it was trained on; writes results.json beside it.
     `workers` processes share the trials (the results do not depend on how many)."""
@@ -113,13 +151,15 @@ def evaluate(
     profile = get_profile(config["profile"])
     trials = profile.trials if trials is None else trials
     run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
-    jobs = [(str(checkpoint), device, t, s, video) for t in config["tasks"] for s in eval_seeds(trials)]
+    if execution not in EXECUTIONS:
+        raise ConfigError(f"--execution must be one of {list(EXECUTIONS)}, got {execution!r}")
+    jobs = [(str(checkpoint), device, t, s, video, execution) for t in config["tasks"] for s in eval_seeds(trials)]
     results = []
     with tqdm(total=len(jobs), desc="eval", disable=not progress) as bar:
         if workers <= 1:
             stream = map(_trial, jobs)
         else:  # spawn: a forked child would inherit the parent's GL and torch state
-            pool = mp.get_context("spawn").Pool(workers)
+            pool = mp.get_context("spawn").Pool(workers, initializer=torch.set_num_threads, initargs=(1,))
             stream = pool.imap(_trial, jobs)
         for r in stream:
             results.append(r)
@@ -135,6 +175,7 @@ def evaluate(
         "profile": profile.name,
         "config_hash": config_hash(config),
         "train_steps": step,
+        "execution": execution,
         "encoder": config.get("encoder"),
         "versions": {
             "stair_bench": __version__,

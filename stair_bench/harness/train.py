@@ -8,6 +8,7 @@ interrupted run resumes where its last checkpoint was and continues the same run
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -32,15 +33,16 @@ def task_names(tasks: list[str] | None = None) -> list[str]:
 
 def ensure_data(tasks: list[str], style: str, profile, out: Path) -> list[Path]:
     """The demo files of a profile (generated when missing; completed when short)."""
+    size, n = profile.image_size, profile.episodes
     return [
-        generate(t, style, profile.episodes, out=out, image_size=profile.image_size, workers=_workers(), progress=True)
-        if not _complete(output_path(out, t, style), profile.episodes)
+        generate(t, style, n, out=out, image_size=size, workers=default_workers(), progress=True)
+        if not _complete(output_path(out, t, style), n)
         else output_path(out, t, style)
         for t in tasks
     ]
 
 
-def _workers() -> int:
+def default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
@@ -70,14 +72,18 @@ def build_policy(preset: dict, cfg) -> torch.nn.Module:
     return ChunkPolicy(cfg) if preset["model"] == "chunk" else BCPolicy(cfg)
 
 
-def encoder_name(preset: dict) -> str:
+def encoder_name(preset: dict, cfg) -> str:
     """Which encoders a run uses (recorded in every result)."""
     name = "observation: CNN + GroupNorm per camera, from scratch"
     if preset["model"] == "stair":
         path = preset.get("stair", {}).get("vae_path")
         name += "; video: " + (
-            f"Wan 2.1 VAE from {path}" if path else "small AutoencoderKLWan pre-trained on the demos"
+            f"Wan 2.1 VAE from {path}"
+            if path
+            else f"small AutoencoderKLWan (base_dim {cfg.vae_base_dim}) pre-trained on the demos"
         )
+        if cfg.video_size:
+            name += f", clips at {cfg.video_size}x{cfg.video_size}"
     return name
 
 
@@ -165,7 +171,7 @@ def train(
         "profile": prof.name,
         "model": cfg.__dict__,
         "seed": seed,
-        "encoder": encoder_name(preset),
+        "encoder": encoder_name(preset, cfg),
     }
     run = Path(out) / f"{preset['name']}-{data}-{prof.name}-{config_hash(config)}"
     run.mkdir(parents=True, exist_ok=True)
@@ -174,13 +180,14 @@ def train(
     torch.manual_seed(seed)
     model = build_policy(preset, cfg).to(dev)
     radius = int(preset.get("resample", {}).get("radius", 3))
+    in_memory = fits_in_memory(files, prof.image_size)
     datasets = [
-        DemoDataset(f, horizon=cfg.horizon, clip_offsets=clip_offsets(preset), key_window=radius) for f in files
+        DemoDataset(f, horizon=cfg.horizon, clip_offsets=clip_offsets(preset), key_window=radius, in_memory=in_memory)
+        for f in files
     ]
     batches = _Batches(datasets, preset, prof.batch_size, seed)
-    actions = torch.from_numpy(np.concatenate([d["actions"] for ds in datasets for d in ds.demos]))
-    qpos = torch.from_numpy(np.concatenate([d["obs/qpos"] for ds in datasets for d in ds.demos]))
-    model.action_norm.fit(actions.to(dev))
+    chunks, qpos = training_chunks(datasets, cfg.horizon)
+    model.action_norm.fit(chunks.to(dev), qpos.to(dev))
     model.qpos_norm.fit(qpos.to(dev))
     opt = torch.optim.AdamW(model.parameters(), lr=prof.lr, weight_decay=1e-4)
     step = 0
@@ -193,7 +200,9 @@ def train(
         torch.set_rng_state(state["torch_rng"])
         step = state["step"]
     elif preset["model"] == "stair" and not preset.get("stair", {}).get("vae_path"):
-        pretrain_video_encoder(model, batches, prof.vae_steps, prof.lr * 3, progress)
+        vae_loss = pretrain_video_encoder(model, batches, prof.vae_steps, prof.vae_batch, prof.lr * 3, progress)
+        with open(run / "log.jsonl", "a") as log:
+            log.write(json.dumps({"step": 0, "vae_steps": prof.vae_steps, "vae_reconstruction_loss": vae_loss}) + "\n")
     if preset["model"] == "stair" and preset.get("stair", {}).get("cache_latents"):
         batches.latents = cache_latents(model, batches, progress)
     stage_two_at = int(preset.get("stair", {}).get("stage1_fraction", 1.0) * prof.steps)
@@ -205,6 +214,8 @@ def train(
             if preset["model"] == "stair" and step >= stage_two_at and model.stage == 1:
                 model.start_stage_two()
             batch = {k: v.to(dev) for k, v in batches.next(task_index).items()}
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(step, prof.steps, prof.lr)
             loss = model.loss(batch)
             opt.zero_grad()
             loss.backward()
@@ -223,8 +234,53 @@ def train(
     return run
 
 
-def pretrain_video_encoder(model, batches: _Batches, steps: int, lr: float, progress: bool) -> None:
-    """Reconstruction pre-training of STAIR's small video VAE on the demo clips, then frozen."""
+def learning_rate(step: int, total: int, peak: float) -> float:
+    """Linear warm-up over the first 2% of steps, then cosine decay to 10% of the peak: a
+    function of the step alone, so a resumed run follows the same schedule."""
+    warmup = max(1, total // 50)
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return peak * (0.1 + 0.45 * (1 + math.cos(math.pi * progress)))
+
+
+def fits_in_memory(files: list[Path], image_size: int, share: float = 0.25) -> bool:
+    """Whether the decoded images of `files` take under `share` of the free memory. Training
+    then decodes them once up front instead of inflating every frame at every draw, which on
+    2 cores costs about a third of a training step."""
+    from stair_bench.data.reader import DemoFile
+
+    frames = 0
+    for path in files:
+        with DemoFile(path) as f:
+            frames += sum(int(f.info(i)["num_samples"]) for i in range(len(f))) * len(f.cameras)
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not Linux: stay on disk
+        return False
+    return frames * image_size * image_size * 3 < share * free
+
+
+def training_chunks(datasets: list[DemoDataset], horizon: int, limit: int = 50_000) -> tuple[torch.Tensor, ...]:
+    """Every sample's action chunk (N, H, 14) and start qpos (N, 14), as the dataset pads them,
+    for fitting the normalisers; a fixed random subset of `limit` samples on large data."""
+    chunks, qpos = [], []
+    for ds in datasets:
+        for d in ds.demos:
+            n = len(d["actions"])
+            steps = np.minimum(np.arange(n)[:, None] + np.arange(horizon), n - 1)
+            chunks.append(d["actions"][steps])
+            qpos.append(d["obs/qpos"])
+    chunks, qpos = np.concatenate(chunks), np.concatenate(qpos)
+    if len(qpos) > limit:
+        keep = np.sort(np.random.default_rng(0).choice(len(qpos), limit, replace=False))
+        chunks, qpos = chunks[keep], qpos[keep]
+    return torch.from_numpy(chunks), torch.from_numpy(qpos)
+
+
+def pretrain_video_encoder(model, batches: _Batches, steps: int, batch: int, lr: float, progress: bool) -> float:
+    """Reconstruction pre-training of STAIR's small video VAE on the demo clips, then frozen;
+    returns the mean reconstruction loss of the last 10% of steps."""
     from tqdm import tqdm
 
     vae = model.video
@@ -232,13 +288,16 @@ def pretrain_video_encoder(model, batches: _Batches, steps: int, lr: float, prog
     vae.vae.train()
     opt = torch.optim.AdamW(vae.vae.parameters(), lr=lr)
     device = next(model.parameters()).device
+    losses = []
     for _ in tqdm(range(steps), desc="pre-train video VAE", disable=not progress):
-        clip = batches.next([0] * len(batches.data.datasets))["clip"][:, :, 0].to(device)
+        clip = batches.next([0] * len(batches.data.datasets))["clip"][:batch, :, 0].to(device)
         loss = vae.reconstruction_loss(clip)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        losses.append(loss.item())
     vae.freeze()
+    return float(np.mean(losses[-max(1, steps // 10) :])) if losses else float("nan")
 
 
 def cache_latents(model, batches: _Batches, progress: bool, chunk: int = 64) -> torch.Tensor:

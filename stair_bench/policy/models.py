@@ -36,6 +36,9 @@ class ModelConfig:
     expert_layers: int = 4
     heads: int = 4
     flow_steps: int = 10
+    relative_actions: bool = True  # learn chunks as offsets from the current qpos (ActionCodec)
+    vae_base_dim: int = 16  # STAIR's small video VAE (without Wan 2.1 weights)
+    video_size: int = 0  # STAIR clips resized to this before the VAE (0: the images' size)
 
 
 class Normalizer(nn.Module):
@@ -60,6 +63,36 @@ class Normalizer(nn.Module):
         return x * self.std + self.mean
 
 
+class ActionCodec(nn.Module):
+    """Action chunks <-> the normalised targets a policy learns.
+
+    With `relative`, a chunk is learned as its offsets from the current joint positions,
+    a_{t+k} - q_t. Absolute targets vary over the whole workspace (std 0.2-0.8 rad per joint
+    here) while the next half second's offsets are a few centimetres, so the same network fits
+    them far better on little data; the absolute chunk is recovered exactly by adding q_t back.
+    """
+
+    def __init__(self, dim: int = 14, relative: bool = True) -> None:
+        super().__init__()
+        self.relative = relative
+        self.norm = Normalizer(dim)
+
+    def _offsets(self, chunks: torch.Tensor, qpos: torch.Tensor) -> torch.Tensor:
+        return chunks - qpos[:, None] if self.relative else chunks
+
+    def fit(self, chunks: torch.Tensor, qpos: torch.Tensor) -> ActionCodec:
+        """chunks (N, H, D) in env units and the qpos (N, D) they start from."""
+        self.norm.fit(self._offsets(chunks, qpos))
+        return self
+
+    def encode(self, chunks: torch.Tensor, qpos: torch.Tensor) -> torch.Tensor:
+        return self.norm(self._offsets(chunks, qpos))
+
+    def decode(self, x: torch.Tensor, qpos: torch.Tensor) -> torch.Tensor:
+        out = self.norm.inverse(x)
+        return out + qpos[:, None] if self.relative else out
+
+
 def weighted_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
     """Paper Eq. 2: sum_t w_t l_t / sum_t w_t (plain mean without weights)."""
     if weight is None:
@@ -77,21 +110,21 @@ class ChunkPolicy(nn.Module):
         self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.dim, cfg.expert_layers, cfg.heads)
         self.flow = FlowMatching(steps=cfg.flow_steps)
         self.qpos_norm = Normalizer(cfg.action_dim)
-        self.action_norm = Normalizer(cfg.action_dim)
+        self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
 
     def context(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
         return torch.cat([tokens, self.query(tokens)], dim=1)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        actions = self.action_norm(batch["actions"])
+        actions = self.action_norm.encode(batch["actions"], batch["qpos"])
         per_sample = self.flow.loss(self.expert, actions, self.context(batch), batch.get("action_mask"))
         return weighted_mean(per_sample, batch.get("weight"))
 
     @torch.no_grad()
     def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """An action chunk (B, H, 14) in the env's units."""
-        return self.action_norm.inverse(self.flow.sample(self.expert, self.context(batch), generator))
+        return self.action_norm.decode(self.flow.sample(self.expert, self.context(batch), generator), batch["qpos"])
 
 
 class BCPolicy(nn.Module):
@@ -103,18 +136,18 @@ class BCPolicy(nn.Module):
             nn.Linear(cfg.dim, 4 * cfg.dim), nn.SiLU(), nn.Linear(4 * cfg.dim, cfg.horizon * cfg.action_dim)
         )
         self.qpos_norm = Normalizer(cfg.action_dim)
-        self.action_norm = Normalizer(cfg.action_dim)
+        self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
 
     def _predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
         return self.head(tokens.mean(dim=1)).view(-1, self.cfg.horizon, self.cfg.action_dim)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        err = (self._predict(batch) - self.action_norm(batch["actions"])).pow(2).mean(dim=-1)
+        err = (self._predict(batch) - self.action_norm.encode(batch["actions"], batch["qpos"])).pow(2).mean(dim=-1)
         mask = batch.get("action_mask")
         per_sample = err.mean(-1) if mask is None else (err * mask).sum(-1) / mask.float().sum(-1).clamp(min=1)
         return weighted_mean(per_sample, batch.get("weight"))
 
     @torch.no_grad()
     def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        return self.action_norm.inverse(self._predict(batch))
+        return self.action_norm.decode(self._predict(batch), batch["qpos"])

@@ -23,7 +23,7 @@ from torch import nn
 
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
 from stair_bench.policy.encoder import ObservationEncoder
-from stair_bench.policy.models import ModelConfig, Normalizer, weighted_mean
+from stair_bench.policy.models import ActionCodec, ModelConfig, Normalizer, weighted_mean
 from stair_bench.policy.query import QFormer
 
 
@@ -37,23 +37,35 @@ def small_wan_vae(z_dim: int = 8, base_dim: int = 16):
 
 
 class VideoEncoder(nn.Module):
-    """Clip (B, T, H, W, 3) uint8 -> VAE latent mean (B, z, T', h, w); frozen after pre-training."""
+    """Clip (B, T, H, W, 3) uint8 -> VAE latent mean (B, z, T', h, w); frozen after pre-training.
 
-    def __init__(self, path: str | None = None, z_dim: int = 8) -> None:
+    `size` > 0 resizes the clip's frames to size x size first (area averaging): on a CPU the
+    small VAE at 64 px encodes ~17 clips/s per core and pre-trains at ~2, at 32 px with
+    base_dim 8 ~180 and ~16, which is what makes the cpu profile's STAIR row finish."""
+
+    def __init__(self, path: str | None = None, z_dim: int = 8, base_dim: int = 16, size: int = 0) -> None:
         super().__init__()
+        self.size = size
         if path:
             from diffusers import AutoencoderKLWan
 
             self.vae = AutoencoderKLWan.from_pretrained(path)
             self.name = f"wan2.1-vae ({path})"
         else:
-            self.vae = small_wan_vae(z_dim)
-            self.name = "small AutoencoderKLWan pre-trained on the demos"
+            self.vae = small_wan_vae(z_dim, base_dim)
+            self.name = f"small AutoencoderKLWan (base_dim {base_dim}) pre-trained on the demos"
         self.z_dim = self.vae.config.z_dim
+        if size:
+            self.name += f", clips at {size}x{size}"
 
-    @staticmethod
-    def to_video(clip: torch.Tensor) -> torch.Tensor:
-        return clip.permute(0, 4, 1, 2, 3).float() / 127.5 - 1.0  # (B, 3, T, H, W) in [-1, 1]
+    def to_video(self, clip: torch.Tensor) -> torch.Tensor:
+        video = clip.permute(0, 4, 1, 2, 3).float() / 127.5 - 1.0  # (B, 3, T, H, W) in [-1, 1]
+        if self.size and video.shape[-1] != self.size:
+            b, c, t, h, w = video.shape
+            frames = video.transpose(1, 2).reshape(b * t, c, h, w)
+            frames = F.interpolate(frames, size=(self.size, self.size), mode="area")
+            video = frames.reshape(b, t, c, self.size, self.size).transpose(1, 2)
+        return video
 
     def encode(self, clip: torch.Tensor) -> torch.Tensor:
         return self.vae.encode(self.to_video(clip)).latent_dist.mean
@@ -89,13 +101,13 @@ class StairPolicy(nn.Module):
         self.cfg = cfg
         self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
         self.query = QFormer(cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
-        self.video = VideoEncoder(vae_path)
+        self.video = VideoEncoder(vae_path, base_dim=cfg.vae_base_dim, size=cfg.video_size)
         self.projector = Projector(self.video.z_dim, cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
         self.condition_mlp = nn.Sequential(nn.Linear(cfg.dim, cfg.dim), nn.SiLU(), nn.Linear(cfg.dim, cfg.dim))
         self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.dim, cfg.expert_layers, cfg.heads)
         self.flow = FlowMatching(steps=cfg.flow_steps)
         self.qpos_norm = Normalizer(cfg.action_dim)
-        self.action_norm = Normalizer(cfg.action_dim)
+        self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
         self.lambda_dyn = lambda_dyn
         self.stage = 1
         self.video.freeze()
@@ -125,7 +137,7 @@ class StairPolicy(nn.Module):
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
-        actions = self.action_norm(batch["actions"])
+        actions = self.action_norm.encode(batch["actions"], batch["qpos"])
         if self.stage == 1:
             cond = self.dynamic_condition(batch)
             per_sample = self.flow.loss(self.expert, actions, torch.cat([tokens, cond], 1), batch.get("action_mask"))
@@ -141,4 +153,4 @@ class StairPolicy(nn.Module):
     def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
         context = torch.cat([tokens, self.query(tokens)], 1)
-        return self.action_norm.inverse(self.flow.sample(self.expert, context, generator))
+        return self.action_norm.decode(self.flow.sample(self.expert, context, generator), batch["qpos"])
