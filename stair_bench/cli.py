@@ -146,6 +146,12 @@ def cmd_run(args: argparse.Namespace) -> None:
     print(f"wrote {path}")
 
 
+def cmd_report(args: argparse.Namespace) -> None:
+    from stair_bench.harness.report import report
+
+    print(f"wrote {report(args.runs, args.out)}")
+
+
 def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, help="a preset in policies/ (baseline, resample, bc)")
     p.add_argument("--data", default="fluent", help="fluent or deliberate demonstrations")
@@ -181,6 +187,11 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
         task = "stack_bowls" if args.task == "lift_block" else args.task
         results = bench_generation(task=task, image_size=args.image_size, episodes=args.episodes, workers=args.workers)
+    elif args.policies:
+        from stair_bench.bench import bench_policies
+
+        task = "stack_bowls" if args.task == "lift_block" else args.task
+        results = bench_policies(tuple(args.policies.split(",")), args.profile, task)
     else:
         results = run_bench(
             task=args.task, image_size=args.image_size, seconds=args.seconds, render_quality=args.quality
@@ -228,6 +239,11 @@ def build_parser() -> argparse.ArgumentParser:
     _train_args(p)
     p.set_defaults(func=cmd_run)
 
+    p = sub.add_parser("report", help="the paper's tables and figures from every results.json under RUNS")
+    p.add_argument("runs", metavar="RUNS", help="a folder of evaluated runs")
+    p.add_argument("--out", help="where report.md and the figures go (default RUNS/report)")
+    p.set_defaults(func=cmd_report)
+
     p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")
     p.add_argument("files", nargs="+", metavar="FILE")
     p.add_argument("--json", action="store_true")
@@ -267,6 +283,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--generation", action="store_true", help="measure demo generation (a paper task) instead")
     p.add_argument("--workers", type=int, default=2, help="with --generation: processes to compare with one")
     p.add_argument("--episodes", type=int, default=8, help="with --generation: demos per measurement")
+    p.add_argument(
+        "--policies",
+        metavar="P,P",
+        help="measure training samples/s, inference ms per chunk and rollout steps/s of these presets instead",
+    )
+    p.add_argument("--profile", default="cpu", help="with --policies: the model size and batch to measure")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
     return parser

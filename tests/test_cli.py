@@ -75,6 +75,15 @@ def test_bench_json_has_every_figure(capsys):
     assert out["env_overhead_ratio"] == pytest.approx(out["env_step_per_s"] * out["substeps"] / out["mj_step_per_s"])
 
 
+def test_bench_policies_measures_training_inference_and_rollout(capsys):
+    assert main(["bench", "--json", "--policies", "bc,stair", "--profile", "smoke"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for name in ("bc", "stair"):
+        for figure in ("train_samples_per_s", "infer_ms_per_chunk", "rollout_steps_per_s"):
+            assert out[f"{name}_{figure}"] > 0, (name, figure)
+    assert main(["bench", "--policies", "nope", "--profile", "smoke"]) == 2
+
+
 @pytest.mark.slow
 def test_offline_without_menagerie_root_is_one_line(tmp_path):
     """No MENAGERIE_ROOT and no internet: the download fails and the message says what to do."""

@@ -68,6 +68,8 @@ def test_run_end_to_end_writes_results(policy, tmp_path, data_dir, capsys):
         assert trial["task"] in TASKS and trial["level"] == "easy" and trial["seed"] >= 10**9
         assert 0 < trial["steps"] <= PROFILES["smoke"].max_steps
     assert res["table"]["overall"]["trials"] == len(res["trials"])
+    assert [p.split("/")[-2:] for p in res["data_files"]] == [[t, "fluent.h5"] for t in TASKS]
+    assert results.parent.name.endswith(res["config_hash"])
     assert "overall" in capsys.readouterr().out
     if policy == "stair":
         assert "AutoencoderKLWan" in res["encoder"]
@@ -120,6 +122,12 @@ def test_a_new_policy_is_a_preset_file_and_a_module(tmp_path, data_dir):
                  "--out", str(tmp_path / "runs"), "--data-dir", str(data_dir)]) == 0  # fmt: skip
     (results,) = (tmp_path / "runs").glob("mean-*/results.json")
     assert json.loads(results.read_text())["policy"] == "mean"
+    # ... and the report shows it as a row of its own, beside the paper's rows
+    assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "rep")]) == 0
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "| mean/fluent | 0% [0, 79] (0/1)" in text or "| mean/fluent | 100% [21, 100] (1/1)" in text
+    assert (tmp_path / "rep" / "table2_smoke.png").stat().st_size > 1000
+    assert (tmp_path / "rep" / "coverage_smoke.png").exists()
     bad = tmp_path / "bad.toml"
     bad.write_text('model = "tests.fixtures.mean_policy:Nope"\n')
     assert main(["train", "--policy", str(bad), "--profile", "smoke", "--tasks", *TASKS,
@@ -142,3 +150,22 @@ def test_training_images_are_decoded_into_memory_only_when_they_fit(data_dir):
     files = ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
     assert fits_in_memory(files, 32)
     assert not fits_in_memory(files, 32, share=1e-12)
+
+
+def test_wilson_interval_matches_known_values():
+    from stair_bench.harness.report import wilson
+
+    assert wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert wilson(0, 15) == pytest.approx((0.0, 0.2039), abs=1e-4)
+    assert wilson(15, 15) == pytest.approx((0.7961, 1.0), abs=1e-4)
+    assert wilson(0, 0) == (0.0, 1.0)
+
+
+def test_report_on_nothing_or_a_broken_results_file_fails_in_one_line(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    assert "no results.json" in capsys.readouterr().err
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "results.json").write_text("{not json")
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "not a stair-bench results file" in err

@@ -96,5 +96,7 @@ def model_config(profile: Profile, n_tasks: int) -> ModelConfig:
 
 
 def config_hash(config: dict) -> str:
-    """A short, stable hash of a run's configuration (for results and checkpoints)."""
-    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
+    """A short, stable hash of a run's configuration (for results and checkpoints). Where the
+    data files lie (`data_files`) is not part of it: the same run on another disk is the same."""
+    same = {k: v for k, v in config.items() if k != "data_files"}
+    return hashlib.sha256(json.dumps(same, sort_keys=True).encode()).hexdigest()[:12]

@@ -177,6 +177,7 @@ def evaluate(
         "train_steps": step,
         "execution": execution,
         "encoder": config.get("encoder"),
+        "data_files": config.get("data_files", []),
         "versions": {
             "stair_bench": __version__,
             "torch": torch.__version__,

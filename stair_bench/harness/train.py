@@ -174,6 +174,7 @@ def train(
         "encoder": encoder_name(preset, cfg),
     }
     run = Path(out) / f"{preset['name']}-{data}-{prof.name}-{config_hash(config)}"
+    config["data_files"] = [str(Path(f).resolve()) for f in files]  # for reports; not hashed
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(config, indent=2))
     dev = pick_device(device)

@@ -1,0 +1,276 @@
+"""`stair-bench report RUNS_DIR`: the paper's tables and figures from evaluated runs.
+
+Every `results.json` under RUNS_DIR is one (policy, data, profile) cell; runs of the same cell
+(other seeds, reruns) pool their trials. Each simulated rate is shown with its trial count and a
+95% Wilson interval, beside the paper's real-robot figure (15 trials per task, 30 per level);
+the paper's numbers ship with the package (`assets/paper_results.json`). The datasets the runs
+trained on give the data tables and the Fig. 1 / Fig. 4-style figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from stair_bench.errors import ConfigError
+from stair_bench.paths import asset_path
+
+LEVELS = ("easy", "middle", "hard")
+# The paper's Table 2 rows (method/data) and its Table 1 rows for the independent base policy.
+TABLE2 = ("baseline/fluent", "baseline/deliberate", "resample/fluent", "stair/fluent", "stair/deliberate")
+TABLE1 = {"bc/fluent": "fluent", "bc/deliberate": "deliberate", "bc_resample/fluent": "resample"}
+Z95 = 1.959964
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of k successes in n trials (sound at 0/n and n/n, unlike the
+    normal approximation, which matters at 5-15 trials per cell)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def paper_results() -> dict[str, Any]:
+    return json.loads(asset_path("paper_results.json").read_text())
+
+
+def collect(runs_dir: str | Path) -> dict[str, dict[str, Any]]:
+    """Cells keyed "profile:policy/data": pooled trials, runs, data files, results paths."""
+    runs_dir = Path(runs_dir)
+    paths = sorted(runs_dir.rglob("results.json"))
+    if not paths:
+        raise ConfigError(f"{runs_dir}: no results.json below it; evaluate runs first (`stair-bench run` or `eval`)")
+    cells: dict[str, dict[str, Any]] = {}
+    for path in paths:
+        try:
+            res = json.loads(path.read_text())
+            key = f"{res['profile']}:{res['policy']}/{res['data']}"
+            trials = res["trials"]
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise ConfigError(f"{path}: not a stair-bench results file ({e}); rerun `stair-bench eval`") from None
+        cell = cells.setdefault(key, {"trials": [], "runs": [], "data_files": set(), "train_steps": set()})
+        cell["trials"] += trials
+        cell["runs"].append(str(path.parent))
+        cell["data_files"].update(res.get("data_files", []))
+        cell["train_steps"].add(res.get("train_steps"))
+        cell["encoder"] = res.get("encoder")
+    return cells
+
+
+def rate(trials: list[dict]) -> dict[str, Any]:
+    k, n = sum(bool(t["success"]) for t in trials), len(trials)
+    lo, hi = wilson(k, n)
+    return {"k": k, "n": n, "rate": k / n if n else None, "lo": lo, "hi": hi}
+
+
+def cell_rates(trials: list[dict]) -> dict[str, dict[str, Any]]:
+    """Per level, per task and overall."""
+    out = {lv: rate([t for t in trials if t["level"] == lv]) for lv in LEVELS}
+    for task in dict.fromkeys(t["task"] for t in trials):
+        out[task] = rate([t for t in trials if t["task"] == task])
+    out["overall"] = rate(trials)
+    return out
+
+
+def _fmt(r: dict[str, Any] | None) -> str:
+    if not r or not r["n"]:
+        return "-"
+    return f"{100 * r['rate']:.0f}% [{100 * r['lo']:.0f}, {100 * r['hi']:.0f}] ({r['k']}/{r['n']})"
+
+
+def _paper(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f}%"
+
+
+def _table(rows: list[tuple[str, dict, dict]], columns: list[str], first: str = "method/data") -> list[str]:
+    """Markdown: one row per entry, each column 'sim [95% CI] (k/n)' then the paper's figure."""
+    head = f"| {first} | " + " | ".join(f"{c} (sim) | {c} (paper)" for c in columns) + " |"
+    lines = [head, "|" + "---|" * (1 + 2 * len(columns))]
+    for name, sim, paper in rows:
+        cells = [f"{_fmt(sim.get(c))} | {_paper(paper.get(c))}" for c in columns]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def dataset_rows(files: list[str], resample: tuple[int, float] | None) -> list[dict[str, Any]]:
+    from stair_bench.data.stats import file_stats
+
+    return [file_stats(f, resample) for f in sorted(files) if Path(f).exists()]
+
+
+def resample_setting() -> tuple[int, float]:
+    from stair_bench.harness.config import load_preset
+
+    rs = load_preset("resample").get("resample", {})
+    return int(rs.get("radius", 3)), float(rs.get("lambda", 1.0))
+
+
+def plot_levels(entries: list[tuple[str, dict, dict]], out: Path, title: str) -> None:
+    """Grouped bars per level: simulated rate with its Wilson interval, the paper's as a mark."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from stair_bench.paths import atomic_write
+
+    cols = [*LEVELS, "overall"]
+    fig, ax = plt.subplots(figsize=(1.6 + 1.9 * len(cols), 3.8))
+    width = 0.8 / max(1, len(entries))
+    x = np.arange(len(cols))
+    for i, (name, sim, paper) in enumerate(entries):
+        pos = x - 0.4 + width * (i + 0.5)
+        vals = [100 * (sim[c]["rate"] or 0) if sim.get(c) and sim[c]["n"] else np.nan for c in cols]
+        lo = [v - 100 * sim[c]["lo"] if sim.get(c) and sim[c]["n"] else 0 for v, c in zip(vals, cols, strict=True)]
+        hi = [100 * sim[c]["hi"] - v if sim.get(c) and sim[c]["n"] else 0 for v, c in zip(vals, cols, strict=True)]
+        ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=f"{name} (sim)")
+        marks = [paper.get(c, np.nan) for c in cols]
+        ax.scatter(pos, marks, marker="D", s=14, facecolor="white", edgecolor="k", zorder=3)
+    ax.scatter([], [], marker="D", s=14, facecolor="white", edgecolor="k", label="paper (real robot)")
+    ax.set_xticks(x, cols)
+    ax.set_ylabel("success [%]")
+    ax.set_ylim(0, 105)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)
+
+
+def plot_alpha_success(points: list[dict[str, Any]], paper: dict[str, Any], out: Path) -> None:
+    """Fig. 1-style: the alignment fraction alpha of each task's data against the success of the
+    policy trained on it (one point per task and data condition), with the paper's pen-cap pair."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stair_bench.paths import atomic_write
+
+    fig, ax = plt.subplots(figsize=(5.2, 3.8))
+    colours = {"fluent": "tab:blue", "deliberate": "tab:orange"}
+    for p in points:
+        ax.errorbar(
+            p["alpha"],
+            100 * p["rate"],
+            yerr=[[100 * (p["rate"] - p["lo"])], [100 * (p["hi"] - p["rate"])]],
+            fmt="o",
+            color=colours.get(p["style"], "tab:gray"),
+            ecolor="0.6",
+            ms=4,
+            capsize=2,
+        )
+        ax.annotate(p["task"].replace("_", " "), (p["alpha"], 100 * p["rate"]), fontsize=6, xytext=(3, 3),
+                    textcoords="offset points")  # fmt: skip
+    for style, v in paper.get("fig1_pen_cap", {}).items():
+        ax.scatter(v["alignment_fraction"], v["success"], marker="*", s=120, color=colours.get(style, "k"),
+                   edgecolor="k", label=f"paper, pen cap, {style}")  # fmt: skip
+    for style, c in colours.items():
+        ax.scatter([], [], color=c, label=f"sim, {style} data")
+    ax.set_xlabel("alignment fraction alpha of the demos")
+    ax.set_ylabel("success [%]")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(-5, 105)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)
+
+
+def report(runs_dir: str | Path, out: str | Path | None = None, figures: bool = True) -> Path:
+    """Write report.md (and PNG figures) for every profile found under runs_dir."""
+    from stair_bench.data.stats import format_stats, plot_stats, public
+    from stair_bench.paths import atomic_write
+
+    runs_dir = Path(runs_dir)
+    out = Path(out) if out else runs_dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    cells = collect(runs_dir)
+    paper = paper_results()
+    by_profile: dict[str, dict[str, dict]] = defaultdict(dict)
+    for key, cell in cells.items():
+        profile, name = key.split(":", 1)
+        by_profile[profile][name] = cell
+    r, lam = resample_setting()
+    lines = [
+        "# stair-bench replication report",
+        "",
+        f"From {len(cells)} evaluated (policy, data, profile) cells under `{runs_dir}`. Simulated cells: "
+        "success rate, 95% Wilson interval, (successes/trials). Paper: the real-robot figure "
+        "(15 trials per task, 30 per level, 90 overall).",
+        "",
+    ]
+    summary: dict[str, Any] = {}
+    for profile, named in sorted(by_profile.items()):
+        rates = {name: cell_rates(c["trials"]) for name, c in named.items()}
+        summary[profile] = rates
+        lines += [f"## Profile `{profile}`", ""]
+        for name, c in sorted(named.items()):
+            steps = ", ".join(str(s) for s in sorted(c["train_steps"], key=str))
+            lines.append(f"- {name}: {len(c['runs'])} run(s), {steps} training steps; encoder: {c['encoder']}")
+        lines.append("")
+        # Table 2: methods x data by level (paper rows first, then anything else, e.g. a user's).
+        t2 = [n for n in TABLE2 if n in rates] + sorted(n for n in rates if n not in TABLE2 and n not in TABLE1)
+        cols = [*LEVELS, "overall"]
+        if t2:
+            rows = [(n, rates[n], paper["table2_by_level"].get(n, {})) for n in t2]
+            lines += ["### Table 2: success by level", "", *_table(rows, cols), ""]
+            if figures:
+                plot_levels(rows, out / f"table2_{profile}.png", f"Table 2 ({profile} profile) vs the paper")
+                lines += [f"![Table 2](table2_{profile}.png)", ""]
+            tasks = [t for t in paper["table3_per_task"]["baseline/fluent"] if t != "avg"]
+            per_task = {t: {n: rates[n].get(t) for n in t2} for t in tasks}
+            paper3 = {t: {n: paper["table3_per_task"].get(n, {}).get(t) for n in t2} for t in tasks}
+            rows3 = [(t, per_task[t], paper3[t]) for t in tasks if any(per_task[t].values())]
+            lines += ["### Table 3: success per task", "", *_table(rows3, t2, first="task"), ""]
+        t1 = [n for n in TABLE1 if n in rates]
+        if t1:
+            rows1 = [(n, rates[n], paper["table1_pi05_by_level"].get(TABLE1[n], {})) for n in t1]
+            lines += [
+                "### Table 1: the data effect on an independent base policy",
+                "",
+                "Simulated: `bc` (CNN + MLP chunk regression); paper: pi0.5.",
+                "",
+                *_table(rows1, cols),
+                "",
+            ]
+            if figures:
+                plot_levels(rows1, out / f"table1_{profile}.png", f"Table 1 ({profile} profile): bc vs paper pi0.5")
+                lines += [f"![Table 1](table1_{profile}.png)", ""]
+        files = sorted(set().union(*(c["data_files"] for c in named.values())))
+        stats = dataset_rows(files, (r, lam))
+        if stats:
+            lines += [
+                f"### The data (paper Fig. 1 and 4): frames per phase, alpha, spread; resample r={r}, lambda={lam:g}",
+                "",
+                "```",
+                format_stats(stats),
+                "```",
+                "",
+            ]
+            summary[f"{profile}_data"] = [public(s) for s in stats]
+            if figures:
+                plot_stats(stats, out / f"coverage_{profile}.png")
+                lines += [f"![Fig. 4-style coverage](coverage_{profile}.png)", ""]
+                alpha = {(s["task"], s["style"]): s["alpha"] for s in stats}
+                points = [
+                    {"task": task, "style": data, "alpha": alpha[(task, data)], **rates[f"baseline/{data}"][task]}
+                    for data in ("fluent", "deliberate")
+                    if f"baseline/{data}" in rates
+                    for task in rates[f"baseline/{data}"]
+                    if (task, data) in alpha
+                ]
+                if points:
+                    plot_alpha_success(points, paper, out / f"alpha_success_{profile}.png")
+                    lines += [f"![Fig. 1-style: alpha vs baseline success](alpha_success_{profile}.png)", ""]
+    path = out / "report.md"
+    atomic_write(path, lambda tmp: Path(tmp).write_text("\n".join(lines)))
+    atomic_write(out / "report.json", lambda tmp: Path(tmp).write_text(json.dumps(summary, indent=2)))
+    return path
