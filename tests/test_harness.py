@@ -104,6 +104,15 @@ def test_resample_by_sampling_draws_critical_frames_lambda_times_as_often(data_d
     per_frame_outside = np.isin(idx, np.flatnonzero(~window)).mean() / (~window).sum()
     assert per_frame_inside / per_frame_outside == pytest.approx(4.0, rel=0.1)
     assert "weight" not in batches.next([0])  # sampling replaces the loss weights
+    # in loss mode each sample carries Eq. 2's weight of its frame
+    from stair_bench.data.dataset import resample_weights
+
+    eq2 = np.concatenate([resample_weights(d["key_moment"], 10, 4.0) for d in ds.demos])
+    loss = _Batches([ds], {**preset, "resample": {**preset["resample"], "mode": "loss"}}, 512, seed=1)
+    state = loss.state()
+    weights = loss.next([0])["weight"]
+    loss.restore(state)
+    assert np.array_equal(weights.numpy(), eq2[loss.rng.integers(0, len(ds), 512)])
 
 
 def test_eval_with_workers_gives_the_same_trials(tmp_path, data_dir):
@@ -169,3 +178,29 @@ def test_report_on_nothing_or_a_broken_results_file_fails_in_one_line(tmp_path, 
     assert main(["report", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "not a stair-bench results file" in err
+
+
+def test_a_curation_method_is_a_weights_function_in_a_preset(data_dir):
+    from stair_bench.data.dataset import DemoDataset
+    from stair_bench.errors import ConfigError
+    from stair_bench.harness.config import get_profile
+    from stair_bench.harness.train import _Batches, ensure_data
+
+    (path,) = ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
+    ds = DemoDataset(path, horizon=8, clip_offsets=(0,))
+    phase = np.concatenate([d["phase"] for d in ds.demos])
+    rs = {"enabled": True, "weights": "tests.fixtures.curation:alignment_only"}
+    sampling = _Batches([ds], {"model": "chunk", "resample": {**rs, "mode": "sampling"}}, 256, seed=0)
+    drawn = sampling.rng.choice(len(ds), 1000, p=sampling.p)
+    assert (phase[drawn] == 1).all()  # only alignment frames are drawn
+    loss = _Batches([ds], {"model": "chunk", "resample": {**rs, "mode": "loss"}}, 64, seed=0)
+    state = loss.state()
+    batch = loss.next([0])
+    loss.restore(state)
+    idx = loss.rng.integers(0, len(ds), 64)
+    assert torch.equal(batch["weight"], torch.from_numpy((phase[idx] == 1).astype(np.float32)))
+    bad = {"enabled": True, "weights": "tests.fixtures.curation:wrong_length"}
+    with pytest.raises(ConfigError, match=r"must return \d+ finite, non-negative weights"):
+        _Batches([ds], {"model": "chunk", "resample": bad}, 8, seed=0)
+    with pytest.raises(ConfigError, match="cannot load it"):
+        _Batches([ds], {"model": "chunk", "resample": {"enabled": True, "weights": "nope:f"}}, 8, seed=0)

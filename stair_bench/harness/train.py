@@ -97,6 +97,29 @@ def pick_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def frame_weights(resample: dict, demo: dict[str, np.ndarray]) -> np.ndarray:
+    """One demo's per-frame training weights: paper Eq. 2 (lambda inside the critical window,
+    1 elsewhere), or the preset's `weights = "module:function"` (a data-curation method)."""
+    name = resample.get("weights")
+    if not name:
+        return (1.0 + (float(resample.get("lambda", 1.0)) - 1.0) * demo["key_weight"]).astype(np.float32)
+    import importlib
+
+    module, _, func = name.partition(":")
+    try:
+        fn = getattr(importlib.import_module(module), func)
+    except (ImportError, AttributeError, ValueError) as e:
+        raise ConfigError(f"resample weights {name!r}: cannot load it ({e}); write 'package.module:function'") from None
+    w = np.asarray(fn(demo), dtype=np.float32)
+    n = len(demo["actions"])
+    if w.shape != (n,) or not np.isfinite(w).all() or (w < 0).any() or w.sum() <= 0:
+        raise ConfigError(
+            f"resample weights {name!r} must return {n} finite, non-negative weights (one per frame, "
+            f"not all 0); got shape {w.shape}"
+        )
+    return w
+
+
 class _Batches:
     """Endless shuffled batches, with the resample weights of the preset."""
 
@@ -108,17 +131,19 @@ class _Batches:
         self.batch_size = batch_size
         self.rng = np.random.default_rng(seed)
         rs = preset.get("resample", {})
-        lam = float(rs.get("lambda", 1.0)) if rs.get("enabled") else None
         mode = rs.get("mode", "loss")
         if mode not in ("loss", "sampling"):
             raise ConfigError(f"resample mode must be 'loss' or 'sampling', got {mode!r}")
-        # Eq. 2's weights either scale each sample's loss, or make samples that often drawn.
-        self.lam = lam if mode == "loss" else None
+        # Per-frame weights (Eq. 2's, or a user's) either scale each sample's loss, or make
+        # samples that often drawn. Samples are numbered demo by demo, as ConcatDataset does.
+        self.weights: torch.Tensor | None = None
         self.p = None
-        if lam is not None and mode == "sampling":
-            window = np.concatenate([d["key_weight"] for ds in datasets for d in ds.demos])
-            w = 1.0 + (lam - 1.0) * window
-            self.p = w / w.sum()
+        if rs.get("enabled"):
+            w = np.concatenate([frame_weights(rs, d) for ds in datasets for d in ds.demos])
+            if mode == "loss":
+                self.weights = torch.from_numpy(w)
+            else:
+                self.p = w.astype(np.float64) / w.sum()
 
     def state(self) -> dict:
         return self.rng.bit_generator.state
@@ -138,8 +163,8 @@ class _Batches:
         if self.latents is not None:
             batch["latent"] = self.latents[torch.from_numpy(np.asarray(idx))]
         batch["task"] = torch.tensor([task_index[self.task_of[i]] for i in idx])
-        if self.lam is not None:  # paper Eq. 2: lambda inside the critical window, 1 elsewhere
-            batch["weight"] = 1.0 + (self.lam - 1.0) * torch.stack([it["key_weight"] for it in items])
+        if self.weights is not None:
+            batch["weight"] = self.weights[torch.from_numpy(np.asarray(idx))]
         return batch
 
 
