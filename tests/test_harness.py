@@ -204,3 +204,23 @@ def test_a_curation_method_is_a_weights_function_in_a_preset(data_dir):
         _Batches([ds], {"model": "chunk", "resample": bad}, 8, seed=0)
     with pytest.raises(ConfigError, match="cannot load it"):
         _Batches([ds], {"model": "chunk", "resample": {"enabled": True, "weights": "nope:f"}}, 8, seed=0)
+
+
+def test_damaged_or_foreign_checkpoints_fail_in_one_line(tmp_path, capsys):
+    (tmp_path / "checkpoint.pt").write_bytes(b"\x00garbage" * 10)
+    assert main(["eval", str(tmp_path), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "not a readable checkpoint" in err
+    torch.save({"weights": 1}, tmp_path / "checkpoint.pt")
+    assert main(["eval", str(tmp_path), "--device", "cpu"]) == 2
+    assert "not a stair-bench checkpoint" in capsys.readouterr().err
+
+
+def test_a_checkpoint_of_another_model_version_fails_in_one_line(tmp_path, data_dir, capsys):
+    run = train_mod.train("bc", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    state["model"]["action_norm.mean"] = state["model"].pop("action_norm.norm.mean")  # an older layout
+    torch.save(state, run / "checkpoint.pt")
+    assert main(["eval", str(run), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "do not fit this version's model" in err

@@ -24,7 +24,7 @@ import torch
 from stair_bench.env import StairBenchEnv
 from stair_bench.errors import ConfigError
 from stair_bench.harness.config import Profile, config_hash, get_profile
-from stair_bench.harness.train import build_policy, pick_device, task_names
+from stair_bench.harness.train import build_policy, pick_device, read_checkpoint, restore_model, task_names
 from stair_bench.policy.models import ModelConfig
 from stair_bench.robot import CAMERAS
 
@@ -41,10 +41,10 @@ def load_checkpoint(path: str | Path, device: str = "auto"):
     if not ckpt.exists():
         raise ConfigError(f"{ckpt}: no checkpoint; train one with `stair-bench train`")
     dev = pick_device(device)
-    state = torch.load(ckpt, map_location=dev, weights_only=False)
+    state = read_checkpoint(ckpt, dev)
     config = state["config"]
     model = build_policy(config["policy"], ModelConfig(**config["model"])).to(dev)
-    model.load_state_dict(state["model"])
+    restore_model(model, state, ckpt)
     model.eval()
     return model, config, state["step"], dev
 

@@ -219,8 +219,8 @@ def train(
     step = 0
     ckpt = run / "checkpoint.pt"
     if ckpt.exists():
-        state = torch.load(ckpt, map_location=dev, weights_only=False)
-        model.load_state_dict(state["model"])
+        state = read_checkpoint(ckpt, dev)
+        restore_model(model, state, ckpt)
         opt.load_state_dict(state["optimizer"])
         batches.restore(state["batches"])
         torch.set_rng_state(state["torch_rng"])
@@ -339,6 +339,28 @@ def cache_latents(model, batches: _Batches, progress: bool, chunk: int = 64) -> 
             clip = torch.stack([it["clip"] for it in items])[:, :, 0].to(device)
             out.append(model.video.encode(clip).to(torch.float16).cpu())
     return torch.cat(out).to(device)
+
+
+def read_checkpoint(path: Path, dev) -> dict:
+    """A checkpoint's state, or a one-line error for a damaged or foreign file."""
+    try:
+        state = torch.load(path, map_location=dev, weights_only=False)
+    except Exception as e:  # torch raises pickle, zip and runtime errors for damaged files
+        raise ConfigError(f"{path}: not a readable checkpoint ({type(e).__name__}); delete it to retrain") from None
+    if not isinstance(state, dict) or not {"model", "config", "step"} <= state.keys():
+        raise ConfigError(f"{path}: not a stair-bench checkpoint (no model, config and step); delete it to retrain")
+    return state
+
+
+def restore_model(model: torch.nn.Module, state: dict, path: Path) -> None:
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as e:
+        first = str(e).splitlines()[0]
+        raise ConfigError(
+            f"{path}: its parameters do not fit this version's model ({first}); retrain it, or evaluate it "
+            "with the stair-bench version that wrote it"
+        ) from None
 
 
 def _save(path: Path, model, opt, batches: _Batches, step: int, config: dict) -> None:
