@@ -221,6 +221,7 @@ def test_a_checkpoint_of_another_model_version_fails_in_one_line(tmp_path, data_
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     state["model"]["action_norm.mean"] = state["model"].pop("action_norm.norm.mean")  # an older layout
     torch.save(state, run / "checkpoint.pt")
+    capsys.readouterr()
     assert main(["eval", str(run), "--device", "cpu"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "do not fit this version's model" in err
