@@ -67,7 +67,10 @@ def test_run_end_to_end_writes_results(policy, tmp_path, data_dir, capsys):
     for trial in res["trials"]:
         assert trial["task"] in TASKS and trial["level"] == "easy" and trial["seed"] >= 10**9
         assert 0 < trial["steps"] <= PROFILES["smoke"].max_steps
+        assert {"grasped", "placed", "alignment"} <= trial["reached"].keys()  # stack_bowls' conditions
     assert res["table"]["overall"]["trials"] == len(res["trials"])
+    reached = res["table"]["per_task"]["stack_bowls"]["reached"]
+    assert reached["alignment"] == np.mean([t["reached"]["alignment"] for t in res["trials"]])
     assert [p.split("/")[-2:] for p in res["data_files"]] == [[t, "fluent.h5"] for t in TASKS]
     assert results.parent.name.endswith(res["config_hash"])
     assert "overall" in capsys.readouterr().out

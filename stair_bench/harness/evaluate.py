@@ -89,6 +89,8 @@ def rollout(
     replan = max(1, model.cfg.horizon // 2) if execution == "receding" else 1
     ensemble = TemporalEnsemble()
     success, steps, frames, queue = False, 0, [], []
+    # How far a trial got, for partial credit: each key condition ever true, alignment reached.
+    reached = dict.fromkeys([*env.task.key_conditions(env.data), "alignment"], False)
     generator = torch.Generator(device=dev).manual_seed(seed)
     terminated = False
     while steps < horizon and not success and not terminated:
@@ -107,8 +109,18 @@ def rollout(
         if video:
             frames.append(env.render())
         success = bool(info["is_success"])
+        now = {**env.task.key_conditions(env.data), "alignment": env.task.in_alignment(env.data)}
+        reached = {k: reached[k] or bool(v) for k, v in now.items()}
     env.close()
-    return {"task": task, "level": env.task.level, "seed": seed, "success": success, "steps": steps, "_frames": frames}
+    return {
+        "task": task,
+        "level": env.task.level,
+        "seed": seed,
+        "success": success,
+        "steps": steps,
+        "reached": reached,
+        "_frames": frames,
+    }
 
 
 _LOADED: dict = {}
@@ -198,7 +210,11 @@ def table(results: list[dict]) -> dict:
     """Success rates per task, per level and overall (paper Tables 2 and 3)."""
 
     def rate(rows):
-        return {"success": float(np.mean([r["success"] for r in rows])) if rows else None, "trials": len(rows)}
+        out = {"success": float(np.mean([r["success"] for r in rows])) if rows else None, "trials": len(rows)}
+        if rows and all("reached" in r for r in rows):  # share of trials that reached each condition
+            names = dict.fromkeys(k for r in rows for k in r["reached"])
+            out["reached"] = {k: float(np.mean([r["reached"].get(k, False) for r in rows])) for k in names}
+        return out
 
     return {
         "per_task": {
@@ -213,7 +229,9 @@ def format_table(res: dict) -> str:
     t = res["table"]
     lines = [f"{res['policy']} on {res['data']} ({res['profile']} profile, {res['train_steps']} steps)"]
     for name, row in t["per_task"].items():
-        lines.append(f"  {name:16s} {row['success']:6.1%}  ({row['trials']} trials)")
+        reached = ", ".join(f"{k} {v:.0%}" for k, v in row.get("reached", {}).items())
+        line = f"  {name:16s} {row['success']:6.1%}  ({row['trials']} trials)"
+        lines.append(line + (f"  reached: {reached}" if reached else ""))
     for level, row in t["per_level"].items():
         if row["trials"]:
             lines.append(f"  {level:16s} {row['success']:6.1%}")

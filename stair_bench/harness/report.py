@@ -98,6 +98,29 @@ def _table(rows: list[tuple[str, dict, dict]], columns: list[str], first: str = 
     return lines
 
 
+def progress_table(named: dict[str, dict], order: list[str]) -> list[str]:
+    """Markdown: per task (rows) and method/data (columns), the share of trials that reached
+    the alignment region, with the other key conditions' shares (trials recorded without
+    `reached`, by an older version, are left out)."""
+    names = [n for n in order if any("reached" in t for t in named[n]["trials"])]
+    if not names:
+        return []
+    tasks = list(dict.fromkeys(t["task"] for n in names for t in named[n]["trials"]))
+    lines = ["| task | " + " | ".join(names) + " |", "|" + "---|" * (1 + len(names))]
+    for task in tasks:
+        cells = []
+        for n in names:
+            trials = [t for t in named[n]["trials"] if t["task"] == task and "reached" in t]
+            if not trials:
+                cells.append("-")
+                continue
+            share = {k: sum(t["reached"][k] for t in trials) for k in trials[0]["reached"]}
+            others = ", ".join(f"{k} {v}" for k, v in share.items() if k != "alignment")
+            cells.append(f"{share.get('alignment', 0)}/{len(trials)} ({others})")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def dataset_rows(files: list[str], resample: tuple[int, float] | None) -> list[dict[str, Any]]:
     from stair_bench.data.stats import file_stats
 
@@ -230,6 +253,18 @@ def report(runs_dir: str | Path, out: str | Path | None = None, figures: bool = 
             paper3 = {t: {n: paper["table3_per_task"].get(n, {}).get(t) for n in t2} for t in tasks}
             rows3 = [(t, per_task[t], paper3[t]) for t in tasks if any(per_task[t].values())]
             lines += ["### Table 3: success per task", "", *_table(rows3, t2, first="task"), ""]
+        progress = progress_table(named, t2 + [n for n in TABLE1 if n in rates])
+        if progress:
+            lines += [
+                "### How far trials got (partial credit)",
+                "",
+                "Share of trials that ever reached the task's alignment region (`in_alignment`), and in "
+                "brackets each key condition (grasped, contact, ...), per task: where rows differ even when "
+                "success is near zero.",
+                "",
+                *progress,
+                "",
+            ]
         t1 = [n for n in TABLE1 if n in rates]
         if t1:
             rows1 = [(n, rates[n], paper["table1_pi05_by_level"].get(TABLE1[n], {})) for n in t1]
