@@ -141,6 +141,25 @@ def test_stair_stage_two_trains_the_query_and_leaves_the_frozen_pathway_bit_iden
     assert chunk.shape == (3, 8, 14)
 
 
+def test_stair_expert_sees_the_condition_scale_free(monkeypatch):
+    """Stage II matches the condition's direction (1 - cosine); a prediction at another scale
+    must give the expert the same input, and so the same chunk."""
+    from stair_bench.policy.models import ModelConfig
+    from stair_bench.policy.stair import StairPolicy
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(n_tasks=6, horizon=8, dim=32, cnn_width=8, queries=4, query_layers=1, expert_layers=1)
+    policy = StairPolicy(cfg)
+    batch = _batch()
+    chunk = policy.act(batch, generator=torch.Generator().manual_seed(0))
+    forward = policy.query.forward
+    monkeypatch.setattr(policy.query, "forward", lambda tokens: 2.5 * forward(tokens))
+    scaled = policy.act(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(chunk, scaled, atol=1e-5)
+    c = torch.randn(3, 4, 32)
+    assert torch.allclose(policy.expert_condition(c).norm(dim=-1), torch.full((3, 4), 32**0.5))
+
+
 def test_stair_cached_latents_give_the_condition_of_the_clip():
     from stair_bench.policy.models import ModelConfig
     from stair_bench.policy.stair import StairPolicy

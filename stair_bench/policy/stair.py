@@ -135,22 +135,32 @@ class StairPolicy(nn.Module):
                 latent = self.video.encode(batch["clip"][:, :, 0])
         return self.condition_mlp(self.projector(latent))
 
+    @staticmethod
+    def expert_condition(cond: torch.Tensor) -> torch.Tensor:
+        """What the action expert sees of a condition: each token's direction (at the norm of
+        sqrt(dim)). Stage II matches directions only (1 - cosine), so a predicted condition
+        may be right in direction and off in scale (measured: cosine 0.999, norm 2.2x the
+        target's); scale-free, the expert sees what the query module learned to match."""
+        return F.normalize(cond, dim=-1) * cond.shape[-1] ** 0.5
+
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
         actions = self.action_norm.encode(batch["actions"], batch["qpos"])
+        mask = batch.get("action_mask")
         if self.stage == 1:
-            cond = self.dynamic_condition(batch)
-            per_sample = self.flow.loss(self.expert, actions, torch.cat([tokens, cond], 1), batch.get("action_mask"))
+            cond = self.expert_condition(self.dynamic_condition(batch))
+            per_sample = self.flow.loss(self.expert, actions, torch.cat([tokens, cond], 1), mask)
             return weighted_mean(per_sample, batch.get("weight"))
         with torch.no_grad():
             target = self.dynamic_condition(batch)
         predicted = self.query(tokens)
         dyn = (1 - F.cosine_similarity(predicted, target, dim=-1)).mean()
-        per_sample = self.flow.loss(self.expert, actions, torch.cat([tokens, target], 1), batch.get("action_mask"))
+        context = torch.cat([tokens, self.expert_condition(target)], 1)
+        per_sample = self.flow.loss(self.expert, actions, context, mask)
         return weighted_mean(per_sample, batch.get("weight")) + self.lambda_dyn * dyn
 
     @torch.no_grad()
     def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
-        context = torch.cat([tokens, self.query(tokens)], 1)
+        context = torch.cat([tokens, self.expert_condition(self.query(tokens))], 1)
         return self.action_norm.decode(self.flow.sample(self.expert, context, generator), batch["qpos"])
