@@ -101,8 +101,10 @@ def rollout(
                 "task": torch.tensor([task_index], device=dev),
             }
             chunk = model.act(batch, generator=generator)[0].cpu().numpy()
-            ensemble.add(steps, chunk)
-            queue = list(chunk[:replan])
+            if execution == "ensemble":
+                ensemble.add(steps, chunk)
+            else:
+                queue = list(chunk[:replan])
         action = ensemble.action(steps) if execution == "ensemble" else queue.pop(0)
         obs, _, terminated, _, info = env.step(action.astype(np.float32))
         steps += 1
