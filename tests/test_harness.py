@@ -173,6 +173,23 @@ def test_wilson_interval_matches_known_values():
     assert wilson(0, 0) == (0.0, 1.0)
 
 
+def test_level_plot_takes_cells_at_zero_and_all_successes(tmp_path):
+    from stair_bench.harness.report import cell_rates, plot_levels
+
+    trials = [{"task": "stack_bowls", "level": "easy", "success": False}] * 10
+    trials += [{"task": "coin_into_safe", "level": "hard", "success": True}] * 7
+    rates = cell_rates(trials)
+    assert rates["easy"]["k"] == 0 and rates["hard"]["rate"] == 1.0 and rates["middle"]["n"] == 0
+    plot_levels([("baseline/fluent", rates, {"easy": 90.0})], tmp_path / "t.png", "t")
+    assert (tmp_path / "t.png").stat().st_size > 1000
+    from stair_bench.harness.report import paper_results, plot_alpha_success, rate, wilson
+
+    assert wilson(0, 5)[0] == 0.0 and wilson(5, 5)[1] == 1.0  # exact at the ends
+    zero = {"task": "stack_lego", "style": "fluent", "alpha": 0.1, **rate(trials[:5])}
+    plot_alpha_success([zero], paper_results(), tmp_path / "a.png")
+    assert (tmp_path / "a.png").stat().st_size > 1000
+
+
 def test_report_on_nothing_or_a_broken_results_file_fails_in_one_line(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "no results.json" in capsys.readouterr().err

@@ -33,7 +33,8 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     p = k / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # exact at the ends (the formula leaves rounding residue of ~1e-17 there)
+    return (0.0 if k == 0 else centre - half), (1.0 if k == n else centre + half)
 
 
 def paper_results() -> dict[str, Any]:
@@ -151,8 +152,15 @@ def plot_levels(entries: list[tuple[str, dict, dict]], out: Path, title: str) ->
     for i, (name, sim, paper) in enumerate(entries):
         pos = x - 0.4 + width * (i + 0.5)
         vals = [100 * (sim[c]["rate"] or 0) if sim.get(c) and sim[c]["n"] else np.nan for c in cols]
-        lo = [v - 100 * sim[c]["lo"] if sim.get(c) and sim[c]["n"] else 0 for v, c in zip(vals, cols, strict=True)]
-        hi = [100 * sim[c]["hi"] - v if sim.get(c) and sim[c]["n"] else 0 for v, c in zip(vals, cols, strict=True)]
+        # error bars from the Wilson bounds (clamped: at 0/n the bound equals the rate up to rounding)
+        lo = [
+            max(0.0, v - 100 * sim[c]["lo"]) if sim.get(c) and sim[c]["n"] else 0
+            for v, c in zip(vals, cols, strict=True)
+        ]
+        hi = [
+            max(0.0, 100 * sim[c]["hi"] - v) if sim.get(c) and sim[c]["n"] else 0
+            for v, c in zip(vals, cols, strict=True)
+        ]
         ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=f"{name} (sim)")
         marks = [paper.get(c, np.nan) for c in cols]
         ax.scatter(pos, marks, marker="D", s=14, facecolor="white", edgecolor="k", zorder=3)
@@ -183,7 +191,7 @@ def plot_alpha_success(points: list[dict[str, Any]], paper: dict[str, Any], out:
         ax.errorbar(
             p["alpha"],
             100 * p["rate"],
-            yerr=[[100 * (p["rate"] - p["lo"])], [100 * (p["hi"] - p["rate"])]],
+            yerr=[[max(0.0, 100 * (p["rate"] - p["lo"]))], [max(0.0, 100 * (p["hi"] - p["rate"]))]],
             fmt="o",
             color=colours.get(p["style"], "tab:gray"),
             ecolor="0.6",
