@@ -149,7 +149,7 @@ def cmd_run(args: argparse.Namespace) -> None:
 def cmd_report(args: argparse.Namespace) -> None:
     from stair_bench.harness.report import report
 
-    print(f"wrote {report(args.runs, args.out)}")
+    print(f"wrote {report(args.runs, args.out, data_dir=args.data_dir)}")
 
 
 def _train_args(p: argparse.ArgumentParser) -> None:
@@ -242,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="the paper's tables and figures from every results.json under RUNS")
     p.add_argument("runs", metavar="RUNS", help="a folder of evaluated runs")
     p.add_argument("--out", help="where report.md and the figures go (default RUNS/report)")
+    p.add_argument("--data-dir", help="where runs without recorded data files trained (`train --data-dir`)")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")

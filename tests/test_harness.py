@@ -245,3 +245,18 @@ def test_a_checkpoint_of_another_model_version_fails_in_one_line(tmp_path, data_
     assert main(["eval", str(run), "--device", "cpu"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "do not fit this version's model" in err
+
+
+def test_report_finds_the_data_of_runs_that_did_not_record_it(tmp_path, data_dir):
+    from stair_bench.harness.config import get_profile
+    from stair_bench.harness.report import report
+    from stair_bench.harness.train import ensure_data
+
+    ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
+    trial = {"task": "stack_bowls", "level": "easy", "seed": 10**9, "success": True, "steps": 9}
+    res = {"policy": "baseline", "data": "fluent", "profile": "smoke", "trials": [trial], "train_steps": 20}
+    (tmp_path / "runs" / "old").mkdir(parents=True)
+    (tmp_path / "runs" / "old" / "results.json").write_text(json.dumps(res))
+    text = report(tmp_path / "runs", tmp_path / "rep", figures=False, data_dir=data_dir).read_text()
+    assert "| baseline/fluent | 100% [21, 100] (1/1) | 90.0%" in text
+    assert "stack_bowls     fluent" in text  # its data, found under data_dir/smoke

@@ -198,8 +198,9 @@ def plot_alpha_success(points: list[dict[str, Any]], paper: dict[str, Any], out:
             ms=4,
             capsize=2,
         )
-        ax.annotate(p["task"].replace("_", " "), (p["alpha"], 100 * p["rate"]), fontsize=6, xytext=(3, 3),
-                    textcoords="offset points")  # fmt: skip
+        if p["rate"] > 0:  # the points at 0 would only pile their labels up
+            ax.annotate(p["task"].replace("_", " "), (p["alpha"], 100 * p["rate"]), fontsize=6, xytext=(3, 3),
+                        textcoords="offset points")  # fmt: skip
     for style, v in paper.get("fig1_pen_cap", {}).items():
         ax.scatter(v["alignment_fraction"], v["success"], marker="*", s=120, color=colours.get(style, "k"),
                    edgecolor="k", label=f"paper, pen cap, {style}")  # fmt: skip
@@ -215,8 +216,12 @@ def plot_alpha_success(points: list[dict[str, Any]], paper: dict[str, Any], out:
     plt.close(fig)
 
 
-def report(runs_dir: str | Path, out: str | Path | None = None, figures: bool = True) -> Path:
-    """Write report.md (and PNG figures) for every profile found under runs_dir."""
+def report(
+    runs_dir: str | Path, out: str | Path | None = None, figures: bool = True, data_dir: str | Path | None = None
+) -> Path:
+    """Write report.md (and PNG figures) for every profile found under runs_dir. Runs record
+    the data files they trained on; for results that do not, `data_dir` (the `--data-dir` of
+    training) is searched for `<profile>/<task>/<data>.h5`."""
     from stair_bench.data.stats import format_stats, plot_stats, public
     from stair_bench.paths import atomic_write
 
@@ -224,6 +229,14 @@ def report(runs_dir: str | Path, out: str | Path | None = None, figures: bool = 
     out = Path(out) if out else runs_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
     cells = collect(runs_dir)
+    if data_dir is not None:
+        for key, cell in cells.items():
+            profile, name = key.split(":", 1)
+            style = name.split("/")[1]
+            for task in dict.fromkeys(t["task"] for t in cell["trials"]):
+                path = Path(data_dir) / profile / task / f"{style}.h5"
+                if path.exists() and not any(Path(f).resolve() == path.resolve() for f in cell["data_files"]):
+                    cell["data_files"].add(str(path.resolve()))
     paper = paper_results()
     by_profile: dict[str, dict[str, dict]] = defaultdict(dict)
     for key, cell in cells.items():
