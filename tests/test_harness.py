@@ -190,6 +190,22 @@ def test_level_plot_takes_cells_at_zero_and_all_successes(tmp_path):
     assert (tmp_path / "a.png").stat().st_size > 1000
 
 
+def test_partial_credit_pools_alignment_and_key_conditions_over_tasks():
+    from stair_bench.harness.report import progress, progress_table
+
+    trials = [
+        {"task": "stack_bowls", "reached": {"grasped": True, "placed": False, "alignment": True}},
+        {"task": "open_lock", "reached": {"key_grasped": True, "lock_held": True, "open": True, "alignment": False}},
+        {"task": "open_lock", "success": False},  # recorded by an older version: left out
+    ]
+    p = progress(trials)
+    assert (p["alignment"]["k"], p["alignment"]["n"]) == (1, 2)
+    assert p["conditions"] == pytest.approx((0.5 + 1.0) / 2)
+    lines = progress_table({"x/fluent": {"trials": trials}}, ["x/fluent"])
+    assert lines[-1] == "| **overall** | 1/2 [9, 91]; conditions met 75% |"
+    assert "| open_lock | 0/1 (key_grasped 1, lock_held 1, open 1) |" in lines
+
+
 def test_report_on_nothing_or_a_broken_results_file_fails_in_one_line(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "no results.json" in capsys.readouterr().err

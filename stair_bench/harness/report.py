@@ -119,7 +119,30 @@ def progress_table(named: dict[str, dict], order: list[str]) -> list[str]:
             others = ", ".join(f"{k} {v}" for k, v in share.items() if k != "alignment")
             cells.append(f"{share.get('alignment', 0)}/{len(trials)} ({others})")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    overall = [progress(named[n]["trials"]) for n in names]
+    lines.append(
+        "| **overall** | "
+        + " | ".join(
+            f"{o['alignment']['k']}/{o['alignment']['n']} [{100 * o['alignment']['lo']:.0f}, "
+            f"{100 * o['alignment']['hi']:.0f}]; conditions met {100 * o['conditions']:.0f}%"
+            for o in overall
+        )
+        + " |"
+    )
     return lines
+
+
+def progress(trials: list[dict]) -> dict[str, Any]:
+    """Partial credit pooled over tasks: the alignment region's reach rate (with its Wilson
+    interval) and the mean share of a task's key conditions a trial ever met. Both move long
+    before success does, so they separate rows that all sit at zero success."""
+    trials = [t for t in trials if "reached" in t]
+    met = [[bool(v) for k, v in t["reached"].items() if k != "alignment"] for t in trials]
+    shares = [sum(m) / len(m) for m in met if m]
+    return {
+        "alignment": rate([{"success": t["reached"].get("alignment", False)} for t in trials]),
+        "conditions": sum(shares) / len(shares) if shares else 0.0,
+    }
 
 
 def dataset_rows(files: list[str], resample: tuple[int, float] | None) -> list[dict[str, Any]]:
@@ -274,16 +297,18 @@ def report(
             paper3 = {t: {n: paper["table3_per_task"].get(n, {}).get(t) for n in t2} for t in tasks}
             rows3 = [(t, per_task[t], paper3[t]) for t in tasks if any(per_task[t].values())]
             lines += ["### Table 3: success per task", "", *_table(rows3, t2, first="task"), ""]
-        progress = progress_table(named, t2 + [n for n in TABLE1 if n in rates])
-        if progress:
+        progress_lines = progress_table(named, t2 + [n for n in TABLE1 if n in rates])
+        summary[f"{profile}_progress"] = {n: progress(c["trials"]) for n, c in named.items()}
+        if progress_lines:
             lines += [
                 "### How far trials got (partial credit)",
                 "",
                 "Share of trials that ever reached the task's alignment region (`in_alignment`), and in "
                 "brackets each key condition (grasped, contact, ...), per task: where rows differ even when "
-                "success is near zero.",
+                "success is near zero. Overall: the alignment reach rate with its Wilson interval, and the mean "
+                "share of its task's key conditions a trial met.",
                 "",
-                *progress,
+                *progress_lines,
                 "",
             ]
         t1 = [n for n in TABLE1 if n in rates]
