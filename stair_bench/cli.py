@@ -152,6 +152,13 @@ def cmd_report(args: argparse.Namespace) -> None:
     print(f"wrote {report(args.runs, args.out, data_dir=args.data_dir)}")
 
 
+def cmd_probe(args: argparse.Namespace) -> None:
+    from stair_bench.harness.probe import format_probe, probe
+
+    result = probe(args.run, args.frames, args.data_dir, args.demos)
+    print(json.dumps(result, indent=2) if args.json else format_probe(result))
+
+
 def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, help="a preset in policies/ (baseline, resample, bc)")
     p.add_argument("--data", default="fluent", help="fluent or deliberate demonstrations")
@@ -244,6 +251,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="where report.md and the figures go (default RUNS/report)")
     p.add_argument("--data-dir", help="where runs without recorded data files trained (`train --data-dir`)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("probe", help="open-loop checks of a trained run: chunk error; STAIR's use of its condition")
+    p.add_argument("run", metavar="RUN", help="a trained run folder")
+    p.add_argument("--frames", type=int, default=24, help="training frames per task")
+    p.add_argument("--data-dir", help="where the run's demos are, if not where it recorded them")
+    p.add_argument("--demos", metavar="DIR", help="held-out demos instead (DIR/<task>/<data>.h5, from `generate`)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")
     p.add_argument("files", nargs="+", metavar="FILE")

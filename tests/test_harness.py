@@ -276,3 +276,26 @@ def test_report_finds_the_data_of_runs_that_did_not_record_it(tmp_path, data_dir
     text = report(tmp_path / "runs", tmp_path / "rep", figures=False, data_dir=data_dir).read_text()
     assert "| baseline/fluent | 100% [21, 100] (1/1) | 90.0%" in text
     assert "stack_bowls     fluent" in text  # its data, found under data_dir/smoke
+
+
+def test_probe_measures_chunk_error_and_whether_stair_uses_its_condition(tmp_path, data_dir, capsys):
+    from stair_bench.errors import ConfigError
+    from stair_bench.harness.probe import probe
+
+    run = train_mod.train("stair", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    res = probe(run, frames=4)
+    row = res["tasks"]["stack_bowls"]
+    assert row["frames"] == 4 and -1 <= row["match"] <= 1 and -1 <= row["spread"] <= 1
+    assert all(np.isfinite(row[k]) and row[k] > 0 for k in ("hold", "policy", "with_true", "with_shuffled"))
+    assert probe(run, frames=4) == res  # the same frames and noise every time
+    # the training files given as "held-out" demos: the same frames, the same numbers
+    same = probe(run, frames=4, demos=data_dir / "smoke")
+    assert same["tasks"] == res["tasks"] and same["frames_from"] == "held-out demos"
+    with pytest.raises(ConfigError, match=r"no fluent demos of stack_bowls at .*: write them with `stair-bench gen"):
+        probe(run, frames=4, demos=tmp_path / "none")
+    bc = train_mod.train("bc", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    assert "match" not in probe(bc, frames=2)["tasks"]["stack_bowls"]
+    capsys.readouterr()
+    assert main(["probe", str(run), "--frames", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "shuffled" in out and "stack_bowls" in out
