@@ -254,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("probe", help="open-loop checks of a trained run: chunk error; STAIR's use of its condition")
     p.add_argument("run", metavar="RUN", help="a trained run folder")
-    p.add_argument("--frames", type=int, default=24, help="training frames per task")
+    p.add_argument("--frames", type=int, default=48, help="frames per task, half from the alignment phase")
     p.add_argument("--data-dir", help="where the run's demos are, if not where it recorded them")
     p.add_argument("--demos", metavar="DIR", help="held-out demos instead (DIR/<task>/<data>.h5, from `generate`)")
     p.add_argument("--json", action="store_true")

@@ -285,8 +285,13 @@ def test_probe_measures_chunk_error_and_whether_stair_uses_its_condition(tmp_pat
     run = train_mod.train("stair", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
     res = probe(run, frames=4)
     row = res["tasks"]["stack_bowls"]
-    assert row["frames"] == 4 and -1 <= row["match"] <= 1 and -1 <= row["spread"] <= 1
-    assert all(np.isfinite(row[k]) and row[k] > 0 for k in ("hold", "policy", "with_true", "with_shuffled"))
+    assert row["frames"] == 4 and row["alignment_frames"] == 2  # half from the alignment phase
+    assert -1 <= row["match"] <= 1 and -1 <= row["spread"] <= 1
+    errors = ("hold", "hold_alignment", "policy", "policy_alignment", "policy_transport", "with_true", "with_shuffled")
+    assert all(np.isfinite(row[k]) and row[k] > 0 for k in errors)
+    # all frames' error is the frame-weighted mean of the two phases' (equal step counts unless a chunk runs off)
+    assert min(row["policy_alignment"], row["policy_transport"]) <= row["policy"]
+    assert row["policy"] <= max(row["policy_alignment"], row["policy_transport"])
     assert probe(run, frames=4) == res  # the same frames and noise every time
     # the training files given as "held-out" demos: the same frames, the same numbers
     same = probe(run, frames=4, demos=data_dir / "smoke")

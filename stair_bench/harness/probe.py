@@ -2,7 +2,8 @@
 
 Closed-loop success says whether a row works; it does not say why a row fails. For every run
 this measures the open-loop chunk error (mean |a - a*| in radians over the valid steps of the
-chunk) beside the error of holding the current joint positions. For a STAIR run it also
+chunk) beside the error of holding the current joint positions, on all frames and on those of
+the alignment and the transport phase. For a STAIR run it also
 measures, per task:
 
 - `match`: the cosine between Stage II's predicted condition and the video condition;
@@ -47,9 +48,21 @@ def _files(config: dict, data_dir: str | Path | None, demos: str | Path | None) 
     return out
 
 
-def _error(chunk: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> float:
-    per_step = (chunk - target).abs().mean(-1)  # (B, H)
-    return float((per_step * mask).sum() / mask.sum())
+def _error(chunk: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, rows: torch.Tensor | None = None) -> float:
+    """Mean |chunk - target| over the valid chunk steps, of all frames or of those in `rows`."""
+    per_step = (chunk - target).abs().mean(-1) * mask  # (B, H)
+    if rows is not None:
+        per_step, mask = per_step[rows], mask[rows]
+    return float(per_step.sum() / mask.sum()) if mask.sum() > 0 else float("nan")
+
+
+def _frames(phase: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n frames without replacement, half from the alignment phase where it has them: the
+    phase the paper is about is a small share of fluent demos and would hardly be drawn."""
+    align, other = np.flatnonzero(phase == 1), np.flatnonzero(phase != 1)
+    k = min(n // 2, len(align))
+    picked = [rng.choice(align, k, replace=False), rng.choice(other, min(n - k, len(other)), replace=False)]
+    return np.concatenate(picked)
 
 
 def _stair_chunk(model, tokens: torch.Tensor, cond: torch.Tensor, qpos: torch.Tensor, seed: int) -> torch.Tensor:
@@ -62,7 +75,7 @@ def _stair_chunk(model, tokens: torch.Tensor, cond: torch.Tensor, qpos: torch.Te
 @torch.no_grad()
 def probe(
     run: str | Path,
-    frames: int = 24,
+    frames: int = 48,
     data_dir: str | Path | None = None,
     demos: str | Path | None = None,
     seed: int = 0,
@@ -87,16 +100,24 @@ def probe(
     }
     for task, path in _files(config, data_dir, demos).items():
         ds = DemoDataset(path, horizon=model.cfg.horizon, clip_offsets=clip_offsets(config["policy"]))
-        idx = rng.choice(len(ds), min(frames, len(ds)), replace=False)
+        phase = np.concatenate([d["phase"] for d in ds.demos])  # samples are numbered demo by demo
+        idx = _frames(phase, min(frames, len(ds)), rng)
         items = [ds[int(i)] for i in idx]
+        aligned = torch.from_numpy(phase[idx] == 1).to(dev)
         keys = ("images", "qpos", "actions", "action_mask", *(("clip",) if stair else ()))
         b = {k: torch.stack([it[k] for it in items]).to(dev) for k in keys}
         b["task"] = torch.full((len(idx),), all_tasks.index(task), device=dev)
         target, mask = b["actions"], b["action_mask"].float()
+        chunk = model.act(b, torch.Generator().manual_seed(seed))
+        hold = b["qpos"][:, None].expand_as(target)
         row = {
             "frames": len(idx),
-            "hold": _error(b["qpos"][:, None].expand_as(target), target, mask),
-            "policy": _error(model.act(b, torch.Generator().manual_seed(seed)), target, mask),
+            "alignment_frames": int(aligned.sum()),
+            "hold": _error(hold, target, mask),
+            "hold_alignment": _error(hold, target, mask, aligned),
+            "policy": _error(chunk, target, mask),
+            "policy_alignment": _error(chunk, target, mask, aligned),
+            "policy_transport": _error(chunk, target, mask, ~aligned),
         }
         if stair:
             tokens = model.encoder(b["images"], model.qpos_norm(b["qpos"]), b["task"])
@@ -119,7 +140,7 @@ def format_probe(result: dict[str, Any]) -> str:
     """A fixed-width table: one line per task, errors in milliradians."""
     rows = result["tasks"]
     stair = any("match" in r for r in rows.values())
-    head = f"{'task':16s} {'frames':>6s} {'hold':>7s} {'policy':>7s}"
+    head = f"{'task':16s} {'frames':>6s} {'hold':>7s} {'policy':>7s} {'align (hold)':>13s} {'transp':>7s}"
     if stair:
         head += f" {'true':>7s} {'shuffled':>8s} {'match':>6s} {'spread':>6s}"
     lines = [
@@ -128,12 +149,19 @@ def format_probe(result: dict[str, Any]) -> str:
     ]
     for task, r in rows.items():
         line = f"{task:16s} {r['frames']:6d} {1e3 * r['hold']:7.1f} {1e3 * r['policy']:7.1f}"
+        align = f"{1e3 * r['policy_alignment']:.1f} ({1e3 * r['hold_alignment']:.1f})"
+        line += f" {align:>13s} {1e3 * r['policy_transport']:7.1f}"
         if stair:
             line += f" {1e3 * r['with_true']:7.1f} {1e3 * r['with_shuffled']:8.1f} {r['match']:6.3f} {r['spread']:6.3f}"
         lines.append(line)
+    lines.append(
+        "hold: holding the current joint positions; policy: the policy's chunk (STAIR: with its predicted "
+        "condition, as at inference), on all frames and on those of the alignment (beside holding still "
+        "there) / transport phase (half the frames are drawn from each)"
+    )
     if stair:
         lines.append(
-            "policy: predicted condition (as at inference); true / shuffled: the video condition of this / "
-            "another frame; match: cosine(predicted, true); spread: mean cosine between frames' conditions"
+            "true / shuffled: STAIR's chunk with the video condition of this / another frame; "
+            "match: cosine(predicted, true); spread: mean cosine between frames' conditions"
         )
     return "\n".join(lines)
