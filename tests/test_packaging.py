@@ -29,7 +29,9 @@ def test_wheel_ships_assets_and_finds_them(tmp_path):
     )
     (wheel,) = tmp_path.glob("stair_bench-*.whl")
     with zipfile.ZipFile(wheel) as zf:
-        assert "stair_bench/assets/platform.toml" in zf.namelist()
+        names = zf.namelist()
+        assert "stair_bench/assets/platform.toml" in names and "stair_bench/assets/paper_results.json" in names
+        assert not any(n.startswith("stair_bench/assets/results/") for n in names)  # README figures stay out
         zf.extractall(tmp_path / "site")
     # Import from the unpacked wheel, away from the checkout: assets resolve inside the package.
     code = "import stair_bench.paths as p; print(p.asset_path('platform.toml'))"
