@@ -3,8 +3,7 @@
 Closed-loop success says whether a row works; it does not say why a row fails. For every run
 this measures the open-loop chunk error (mean |a - a*| in radians over the valid steps of the
 chunk) beside the error of holding the current joint positions, on all frames and on those of
-the alignment and the transport phase. For a STAIR run it also
-measures, per task:
+the alignment and the transport phase. For a STAIR run it also measures, per task:
 
 - `match`: the cosine between Stage II's predicted condition and the video condition;
 - `spread`: the mean cosine between the video conditions of different frames (near 1: the
@@ -65,13 +64,6 @@ def _frames(phase: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate(picked)
 
 
-def _stair_chunk(model, tokens: torch.Tensor, cond: torch.Tensor, qpos: torch.Tensor, seed: int) -> torch.Tensor:
-    """STAIR's chunk from observation tokens and a given condition (its act() uses the predicted one)."""
-    context = torch.cat([tokens, model.expert_condition(cond)], 1)
-    noise = torch.Generator().manual_seed(seed)
-    return model.action_norm.decode(model.flow.sample(model.expert, context, noise), qpos)
-
-
 @torch.no_grad()
 def probe(
     run: str | Path,
@@ -91,6 +83,10 @@ def probe(
     stair = config["policy"]["model"] == "stair"
     all_tasks = task_names()
     rng = np.random.default_rng(seed)
+
+    def noise() -> torch.Generator:  # the same flow noise for every chunk compared
+        return torch.Generator().manual_seed(seed)
+
     out: dict[str, Any] = {
         "run": str(run),
         "policy": config["policy"]["name"],
@@ -108,7 +104,7 @@ def probe(
         b = {k: torch.stack([it[k] for it in items]).to(dev) for k in keys}
         b["task"] = torch.full((len(idx),), all_tasks.index(task), device=dev)
         target, mask = b["actions"], b["action_mask"].float()
-        chunk = model.act(b, torch.Generator().manual_seed(seed))
+        chunk = model.act(b, noise())
         hold = b["qpos"][:, None].expand_as(target)
         row = {
             "frames": len(idx),
@@ -125,12 +121,11 @@ def probe(
             flat = F.normalize(true.flatten(1), dim=-1)
             others = ~torch.eye(len(idx), dtype=torch.bool, device=dev)
             shuffled = true[torch.roll(torch.arange(len(idx)), 1)]  # every frame gets another's
-
             row |= {
                 "match": float(F.cosine_similarity(predicted, true, dim=-1).mean()),
                 "spread": float((flat @ flat.T)[others].mean()) if len(idx) > 1 else 1.0,
-                "with_true": _error(_stair_chunk(model, tokens, true, b["qpos"], seed), target, mask),
-                "with_shuffled": _error(_stair_chunk(model, tokens, shuffled, b["qpos"], seed), target, mask),
+                "with_true": _error(model.act_on(tokens, true, b["qpos"], noise()), target, mask),
+                "with_shuffled": _error(model.act_on(tokens, shuffled, b["qpos"], noise()), target, mask),
             }
         out["tasks"][task] = row
     return out

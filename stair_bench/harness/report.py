@@ -135,7 +135,7 @@ def progress_table(named: dict[str, dict], order: list[str]) -> list[str]:
 def progress(trials: list[dict]) -> dict[str, Any]:
     """Partial credit pooled over tasks: the alignment region's reach rate (with its Wilson
     interval) and the mean share of a task's key conditions a trial ever met. Both move long
-    before success does, so they separate rows that all sit at zero success."""
+    before success does, so they can tell apart rows that all sit at zero success."""
     trials = [t for t in trials if "reached" in t]
     met = [[bool(v) for k, v in t["reached"].items() if k != "alignment"] for t in trials]
     shares = [sum(m) / len(m) for m in met if m]

@@ -162,5 +162,13 @@ class StairPolicy(nn.Module):
     @torch.no_grad()
     def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
-        context = torch.cat([tokens, self.expert_condition(self.query(tokens))], 1)
-        return self.action_norm.decode(self.flow.sample(self.expert, context, generator), batch["qpos"])
+        return self.act_on(tokens, self.query(tokens), batch["qpos"], generator)
+
+    @torch.no_grad()
+    def act_on(
+        self, tokens: torch.Tensor, condition: torch.Tensor, qpos: torch.Tensor, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """The chunk for observation tokens under a given condition: at inference the predicted
+        one; `probe` also passes the video condition and other frames' to see if it matters."""
+        context = torch.cat([tokens, self.expert_condition(condition)], 1)
+        return self.action_norm.decode(self.flow.sample(self.expert, context, generator), qpos)
