@@ -30,16 +30,18 @@ from stair_bench.errors import ConfigError
 
 def _files(config: dict, data_dir: str | Path | None, demos: str | Path | None) -> dict[str, Path]:
     """The run's training files, or with `demos` (a `generate --out` folder) its held-out ones."""
+    from stair_bench.demos.generate import output_path
+
     recorded = {Path(f).parent.name: Path(f) for f in config.get("data_files", [])}
     out = {}
     for task in config["tasks"]:
         if demos is not None:
-            path = Path(demos) / task / f"{config['data']}.h5"
+            path = output_path(demos, task, config["data"])
             hint = f"write them with `stair-bench generate --style {config['data']} --seed 500 --out {demos}`"
         else:
             path = recorded.get(task)
             if (path is None or not path.exists()) and data_dir is not None:
-                path = Path(data_dir) / config["profile"] / task / f"{config['data']}.h5"
+                path = output_path(Path(data_dir) / config["profile"], task, config["data"])
             hint = "pass --data-dir (the `train --data-dir`)"
         if path is None or not path.exists():
             raise ConfigError(f"no {config['data']} demos of {task} at {path or '(not recorded)'}: {hint}")

@@ -253,11 +253,13 @@ def report(
     out.mkdir(parents=True, exist_ok=True)
     cells = collect(runs_dir)
     if data_dir is not None:
+        from stair_bench.demos.generate import output_path
+
         for key, cell in cells.items():
             profile, name = key.split(":", 1)
             style = name.split("/")[1]
             for task in dict.fromkeys(t["task"] for t in cell["trials"]):
-                path = Path(data_dir) / profile / task / f"{style}.h5"
+                path = output_path(Path(data_dir) / profile, task, style)
                 if path.exists() and not any(Path(f).resolve() == path.resolve() for f in cell["data_files"]):
                     cell["data_files"].add(str(path.resolve()))
     paper = paper_results()
