@@ -160,46 +160,42 @@ def bench_policies(
 
     import torch
 
-    from stair_bench.data.dataset import DemoDataset
     from stair_bench.demos.generate import generate
-    from stair_bench.harness import train as tr
-    from stair_bench.harness.config import get_profile, load_preset, model_config
+    from stair_bench.harness import setup
+    from stair_bench.harness.config import get_profile
+    from stair_bench.harness.data import describe_files
     from stair_bench.harness.evaluate import EVAL_SEED_BASE, rollout
+    from stair_bench.harness.run import RunSpec, task_index
+    from stair_bench.policy.registry import load_preset
 
     prof = get_profile(profile)
     results: dict[str, object] = {"policy_profile": profile, "torch_threads": torch.get_num_threads()}
     with tempfile.TemporaryDirectory() as out:
         path = generate(task, "fluent", 1, out=out, image_size=prof.image_size, progress=False)
         for name in policies:
-            preset = load_preset(name)
-            cfg = model_config(prof, n_tasks=len(tr.task_names()))
-            torch.manual_seed(0)
-            model = tr.build_policy(preset, cfg)
-            ds = DemoDataset(path, horizon=cfg.horizon, clip_offsets=tr.clip_offsets(preset), in_memory=True)
-            batches = tr._Batches([ds], preset, prof.batch_size, seed=0)
-            chunks, qpos = tr.training_chunks([ds], cfg.horizon)
-            model.action_norm.fit(chunks, qpos)
-            model.qpos_norm.fit(qpos)
-            if preset["model"] == "stair" and preset.get("stair", {}).get("cache_latents"):
-                batches.latents = tr.cache_latents(model, batches, progress=False)
+            files = describe_files([path], 1)
+            spec = RunSpec(load_preset(name), "fluent", (task,), prof, task_index(), 0, tuple(files))
+            s = setup.build(spec, [path], torch.device("cpu"), in_memory=True)
+            model, batches = s.model, s.batches
+            model.prepare(batches, prof.budget, fresh=False)  # caches as in training, no pre-training
             opt = torch.optim.AdamW(model.parameters(), lr=prof.lr)
             elapsed = 0.0
             for i in range(steps + 2):  # two warm-up steps
                 start = time.perf_counter()
-                loss = model.loss(batches.next([0]))
+                loss = model.loss(batches.next())
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
                 elapsed += (time.perf_counter() - start) if i >= 2 else 0.0
             results[f"{name}_train_samples_per_s"] = steps * prof.batch_size / elapsed
             model.eval()
-            obs = batches.next([0])
+            obs = batches.next()
             one = {"images": obs["images"][:1], "qpos": obs["qpos"][:1], "task": obs["task"][:1]}
             model.act(one)
             results[f"{name}_infer_ms_per_chunk"] = 1000 / _rate(lambda m=model, o=one: m.act(o), 1.0, warmup=1)
             short = dataclasses.replace(prof, max_steps=rollout_steps)
             start = time.perf_counter()
-            r = rollout(model, task, tr.task_names().index(task), EVAL_SEED_BASE, short, torch.device("cpu"))
+            r = rollout(model, task, spec.task_index[task], EVAL_SEED_BASE, short, torch.device("cpu"))
             results[f"{name}_rollout_steps_per_s"] = r["steps"] / (time.perf_counter() - start)
     return results
 

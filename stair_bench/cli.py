@@ -109,7 +109,9 @@ def cmd_stats(args: argparse.Namespace) -> None:
         resample = (r, lam)
     rows = [file_stats(path, resample) for path in args.files]
     if args.plot:
-        plot_stats(rows, args.plot)
+        from stair_bench.env import capture_range
+
+        plot_stats(rows, args.plot, {r["task"]: capture_range(r["task"]) for r in rows})
     if args.json:
         print(json.dumps([public(r) for r in rows], indent=2))
     else:
@@ -137,7 +139,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
 def cmd_run(args: argparse.Namespace) -> None:
     from stair_bench.harness.evaluate import evaluate, format_table
-    from stair_bench.harness.train import default_workers, train
+    from stair_bench.harness.data import default_workers
+    from stair_bench.harness.train import train
 
     run = train(args.policy, args.data, args.tasks, args.profile, args.out, args.data_dir, args.device, args.seed)
     # one rollout per core (each with one torch thread); the trials do not depend on it

@@ -21,9 +21,8 @@ import numpy as np
 
 from stair_bench.errors import ConfigError, DisplayError, ShapeError, StairBenchError
 from stair_bench.rendering import CameraRig
-from stair_bench.robot import ARM_SIDES, CAMERAS, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
+from stair_bench.robot import ARM_SIDES, CAMERAS, CONTROL_HZ, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
 from stair_bench.tasks import Task, get_task
-from stair_bench.tasks.base import CONTROL_HZ
 
 ObsMode = Literal["rgb", "state"]
 NO_DISPLAY = (
@@ -209,3 +208,13 @@ def launch_viewer(model: mujoco.MjModel, data: mujoco.MjData):
     import mujoco.viewer
 
     return mujoco.viewer.launch_passive(model, data)
+
+
+def capture_range(task: str) -> float:
+    """A task's capture range [m]: the largest lateral offset of the held object that still goes
+    in (its `Insertion.clearance` in the scene of seed 0)."""
+    env = StairBenchEnv(task, obs_mode="state")
+    env.reset(seed=0)
+    clearance = env.task.insertion(env.data).clearance
+    env.close()
+    return float(clearance)

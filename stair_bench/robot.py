@@ -26,6 +26,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 MENAGERIE_NAME = "agilex_piper"
+CONTROL_HZ = 30  # [Hz] the rate the PiPER takes joint targets at, and the datasets are recorded at
 ARM_SIDES: tuple[str, str] = ("left", "right")
 ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 GRIPPER_JOINT = "joint7"  # joint8 mirrors it through Menagerie's equality constraint

@@ -10,9 +10,10 @@ from scipy.spatial.transform import Rotation
 
 from stair_bench.demos.servo import TcpServo
 from stair_bench.env import StairBenchEnv
+from stair_bench.geometry import body_pose
 from stair_bench.tasks import paper_tasks
-from stair_bench.tasks.base import Insertion, body_pose
 from stair_bench.tasks.objects import max_penetration, task_geoms
+from stair_bench.tasks.plan import Insertion
 
 PAPER_TASKS = [t.name for t in paper_tasks()]
 PUSH_SPEED = 0.01  # m/s: a careful final approach

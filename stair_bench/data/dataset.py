@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from stair_bench.data.reader import DemoFile
+from stair_bench.data.resample import ResampleConfig, critical_window
 from stair_bench.errors import ConfigError
 
 
@@ -32,8 +33,9 @@ class DemoDataset(torch.utils.data.Dataset):
         horizon: int = 16,
         clip_offsets: Sequence[int] = (-8, -4, 0),
         cameras: Sequence[str] | None = None,
-        key_window: int = 3,
+        key_window: int = ResampleConfig.radius,
         in_memory: bool = False,
+        episodes: int | None = None,
     ) -> None:
         paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
         if horizon < 1:
@@ -56,7 +58,7 @@ class DemoDataset(torch.utils.data.Dataset):
                     self.cameras = cams
                 elif cams != self.cameras:
                     raise ConfigError(f"{path} has cameras {cams}, the first file {self.cameras}")
-                for di in range(len(f)):
+                for di in range(len(f) if episodes is None else min(episodes, len(f))):
                     d = f.demo(di, images=False)
                     keep = {k: d[k] for k in ("actions", "phase", "key_moment", "obs/qpos", "obs/gripper_width")}
                     keep["key_weight"] = critical_window(d["key_moment"], key_window).astype(np.float32)
@@ -117,17 +119,3 @@ def read_frame(ds, t: int) -> np.ndarray:
         _, raw = ds.id.read_direct_chunk((t, 0, 0, 0))
         return np.frombuffer(zlib.decompress(raw), dtype=ds.dtype).reshape(ds.shape[1:])
     return ds[t]
-
-
-def critical_window(key_moment: np.ndarray, radius: int) -> np.ndarray:
-    """Paper Eq. 2's window W = {t : min_k |t - k| <= r} around the key moments (bool, (T,))."""
-    flags = np.asarray(key_moment).astype(bool)
-    if radius <= 0 or not flags.any():
-        return flags.copy()
-    kernel = np.ones(2 * radius + 1)
-    return np.convolve(flags.astype(float), kernel, mode="same") > 0.5
-
-
-def resample_weights(key_moment: np.ndarray, radius: int, lam: float) -> np.ndarray:
-    """Paper Eq. 2's per-frame weights: lambda inside the critical window, 1 elsewhere."""
-    return np.where(critical_window(key_moment, radius), float(lam), 1.0)

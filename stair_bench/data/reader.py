@@ -10,10 +10,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from stair_bench.data.store import SCHEMA, DatasetError
-
-DEMO_ATTRS = ("task", "style", "seed", "success", "num_samples")
-FRAME_KEYS = ("actions", "phase", "key_conditions", "key_moment", "pose_error", "states", "obs/qpos")
+from stair_bench.data.schema import DEMO_ATTRS, FRAME_KEYS, SCHEMA, DatasetError
+from stair_bench.robot import CAMERAS
 
 
 def open_demo_file(path: str | os.PathLike) -> h5py.File:
@@ -40,15 +38,40 @@ def open_demo_file(path: str | os.PathLike) -> h5py.File:
     return f
 
 
-def check_header(f: h5py.File, path: Path, header: dict[str, Any]) -> None:
-    """The file was written with this run's task, style and config (so it may be resumed)."""
+def header_mismatch(have: Any, want: Any, key: str) -> str | None:
+    """The first setting in which a recorded header differs from the wanted one, as
+    "key = have (wanted: want)", or None; nested settings are named by their path."""
+    if isinstance(want, dict) and isinstance(have, dict):
+        for k in sorted(want.keys() | have.keys()):
+            found = header_mismatch(have.get(k), want.get(k), f"{key}.{k}")
+            if found:
+                return found
+        return None
+    return None if have == want else f"{key} = {json.dumps(have)} (wanted: {json.dumps(want)})"
+
+
+def recorded_header(f: h5py.File, keys) -> dict[str, Any]:
+    """The file attributes `keys`, JSON-decoded where the writer encoded them."""
+    out = {}
+    for key in keys:
+        value = f.attrs.get(key)
+        if isinstance(value, str) and value[:1] in "{[":
+            value = json.loads(value)
+        out[key] = value.item() if isinstance(value, np.generic) else value
+    return out
+
+
+def check_header(f: h5py.File, path: Path, header: dict[str, Any], fix: str | None = None) -> None:
+    """The file was written with this header's task, style and generator config (so it may be
+    resumed, or trained on); otherwise a one-line DatasetError naming the first difference."""
+    have = recorded_header(f, header)
     for key, want in header.items():
-        have = f.attrs.get(key)
-        want_s = want if isinstance(want, str) else json.dumps(want)
-        if have != want_s:
+        want = want if isinstance(want, str) else json.loads(json.dumps(want))  # as the file holds it
+        found = header_mismatch(have[key], want, key)
+        if found:
             raise DatasetError(
-                f"{path} was generated with {key} = {have}, this run has {want_s}; "
-                "use another --out folder or delete the file to start over"
+                f"{path} was generated with {found}; "
+                + (fix or "use another --out folder or delete the file to start over")
             )
 
 
@@ -96,8 +119,6 @@ class DemoFile:
     @property
     def cameras(self) -> list[str]:
         """Image streams, in the platform's order (primary, left_wrist, right_wrist)."""
-        from stair_bench.robot import CAMERAS
-
         obs = self.groups[0]["obs"] if self.groups else {}
         return [c for c in CAMERAS if c in obs and obs[c].ndim == 4]
 

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from stair_bench.data.dataset import resample_weights
 from stair_bench.data.reader import DemoFile
+from stair_bench.data.resample import resample_weights
 
 GRID_M = 0.001  # cell size of the coverage area
 
@@ -71,17 +71,6 @@ def file_stats(path: str | os.PathLike, resample: tuple[int, float] | None = Non
     return out
 
 
-def capture_range(task: str) -> float:
-    """The task's capture range [m]: the largest lateral offset that still goes in."""
-    from stair_bench.env import StairBenchEnv
-
-    env = StairBenchEnv(task, obs_mode="state")
-    env.reset(seed=0)
-    clearance = env.task.insertion(env.data).clearance
-    env.close()
-    return float(clearance)
-
-
 def public(stats: dict[str, Any]) -> dict[str, Any]:
     """The JSON-able part (without the scatter points)."""
     return {k: v for k, v in stats.items() if not k.startswith("_")}
@@ -108,9 +97,10 @@ def format_stats(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def plot_stats(rows: list[dict[str, Any]], out: str | os.PathLike) -> None:
+def plot_stats(rows: list[dict[str, Any]], out: str | os.PathLike, capture: dict[str, float]) -> None:
     """Fig. 4-style: per task, the (dx, dz) alignment states of each style over the band of
-    lateral offsets that still go in (the capture range), with inset bars of frames per phase."""
+    lateral offsets that still go in (`capture`: each task's capture range [m], from
+    `env.capture_range`), with inset bars of frames per phase."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -128,8 +118,7 @@ def plot_stats(rows: list[dict[str, Any]], out: str | os.PathLike) -> None:
     order = {"deliberate": 0, "fluent": 1}  # fluent on top: it is the narrower cloud
     for ax, task in zip(axes.flat, tasks, strict=False):
         mine = sorted((r for r in rows if r["task"] == task), key=lambda r: order.get(r["style"], 2))
-        capture = capture_range(task)
-        ax.axvspan(-capture * 1000, capture * 1000, color="tab:green", alpha=0.12, label="capture range")
+        ax.axvspan(-capture[task] * 1000, capture[task] * 1000, color="tab:green", alpha=0.12, label="capture range")
         for r in mine:
             p = r["_points"] * 1000
             ax.scatter(

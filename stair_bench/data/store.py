@@ -35,15 +35,12 @@ from typing import Any
 import h5py
 import numpy as np
 
-from stair_bench.errors import StairBenchError
+from stair_bench.data.reader import check_header, open_demo_file
+from stair_bench.data.schema import DEMO_ATTRS, SCHEMA, DatasetError
 
-SCHEMA = "stair-bench-demos/1"
+__all__ = ["SCHEMA", "DatasetError", "DemoWriter", "parts_dir"]
 _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
 IMAGE_COMPRESSION = {"compression": "gzip", "compression_opts": 1}  # fast; ~3x on renders
-
-
-class DatasetError(StairBenchError):
-    """A demonstration file that is damaged, foreign, of another schema, or inconsistent."""
 
 
 def parts_dir(path: Path) -> Path:
@@ -122,8 +119,6 @@ class DemoWriter:
 
     # --- resuming ------------------------------------------------------------------------------
     def _resume(self) -> None:
-        from stair_bench.data.reader import check_header, open_demo_file
-
         with open_demo_file(self.path) as f:
             check_header(f, self.path, self.header)
             names = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
@@ -140,8 +135,6 @@ class DemoWriter:
 
     def _adopt_parts(self) -> None:
         """Part files finished after the index was last written (killed in between)."""
-        from stair_bench.data.reader import DEMO_ATTRS
-
         if self._packed:
             return
         while True:

@@ -17,11 +17,11 @@ import mujoco
 import numpy as np
 
 from stair_bench.demos.ik import DualArmIK
-from stair_bench.demos.plan import HZ, Segment, travel
 from stair_bench.demos.servo import TcpServo
 from stair_bench.demos.styles import Style
 from stair_bench.env import StairBenchEnv
 from stair_bench.robot import ARM_SIDES
+from stair_bench.tasks.plan import HZ, Segment, travel
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step integrates: exact replay
 SETTLE_AFTER_PLAN = 1.5  # [s] the plan done, how long to wait for success before calling it failed

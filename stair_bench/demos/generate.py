@@ -67,6 +67,23 @@ def output_path(out: str | Path, task: str, style: str) -> Path:
     return Path(out) / task / f"{style}.h5"
 
 
+def generator_header(task: str, style: str, seed: int = 0, images: bool = True, image_size: int = 128) -> dict:
+    """The attributes a demo file records of the generator that wrote it: a file is resumed,
+    or reused for training, only where they match."""
+    return {
+        "task": task,
+        "style": style,
+        "config": {
+            "seed": seed,
+            "images": images,
+            "image_size": image_size,
+            "max_attempts": MAX_ATTEMPTS,
+            "seed_stride": SEED_STRIDE,
+            "style": dataclasses.asdict(get_style(style)),
+        },
+    }
+
+
 def _results(jobs: list[tuple], workers: int) -> Iterator[tuple[int, Demo | None, int, list[int]]]:
     if workers <= 1:
         for job in jobs:
@@ -91,20 +108,8 @@ def generate(
     """Write (or complete) `out/<task>/<style>.h5` with `episodes` successful demos."""
     from tqdm import tqdm
 
-    style_cfg = get_style(style)
     path = output_path(out, task, style)
-    header = {
-        "task": task,
-        "style": style,
-        "config": {
-            "seed": seed,
-            "images": images,
-            "image_size": image_size,
-            "max_attempts": MAX_ATTEMPTS,
-            "seed_stride": SEED_STRIDE,
-            "style": dataclasses.asdict(style_cfg),
-        },
-    }
+    header = generator_header(task, style, seed, images, image_size)
     writer = DemoWriter(path, header, extra={"versions": versions()})
     bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=f"{task} {style}", disable=not progress)
     try:

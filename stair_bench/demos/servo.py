@@ -13,8 +13,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from stair_bench.demos.ik import DualArmIK
-from stair_bench.robot import ARM_JOINT_INDEX, ARM_SIDES, GRIPPER_INDEX, arm_joints, with_arm_joints
-from stair_bench.tasks.base import CONTROL_HZ, Grip, body_pose, frame_pose, matrix_quat
+from stair_bench.geometry import body_pose, frame_pose, matrix_quat
+from stair_bench.robot import ARM_JOINT_INDEX, ARM_SIDES, CONTROL_HZ, GRIPPER_INDEX, arm_joints, with_arm_joints
+from stair_bench.tasks.plan import Grip
 
 SIDE_INDEX = {side: i for i, side in enumerate(ARM_SIDES)}
 

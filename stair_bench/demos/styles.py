@@ -21,8 +21,8 @@ from collections.abc import Iterator
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from stair_bench.demos.plan import RELEASE_PAUSE, TRANSPORT_SPEED, Segment, shifted
 from stair_bench.errors import UnknownNameError
+from stair_bench.tasks.plan import RELEASE_PAUSE, TRANSPORT_SPEED, Segment, shifted
 
 
 @dataclasses.dataclass(frozen=True)

@@ -23,9 +23,8 @@ import torch
 
 from stair_bench.env import StairBenchEnv
 from stair_bench.errors import ConfigError
-from stair_bench.harness.config import Profile, config_hash, get_profile
-from stair_bench.harness.train import build_policy, pick_device, read_checkpoint, restore_model, task_names
-from stair_bench.policy.models import ModelConfig
+from stair_bench.harness.checkpoint import load_run
+from stair_bench.harness.config import Profile
 from stair_bench.robot import CAMERAS
 
 EVAL_SEED_BASE = 1_000_000_000
@@ -33,20 +32,6 @@ EVAL_SEED_BASE = 1_000_000_000
 
 def eval_seeds(trials: int) -> list[int]:
     return [EVAL_SEED_BASE + k for k in range(trials)]
-
-
-def load_checkpoint(path: str | Path, device: str = "auto"):
-    path = Path(path)
-    ckpt = path / "checkpoint.pt" if path.is_dir() else path
-    if not ckpt.exists():
-        raise ConfigError(f"{ckpt}: no checkpoint; train one with `stair-bench train`")
-    dev = pick_device(device)
-    state = read_checkpoint(ckpt, dev)
-    config = state["config"]
-    model = build_policy(config["policy"], ModelConfig(**config["model"])).to(dev)
-    restore_model(model, state, ckpt)
-    model.eval()
-    return model, config, state["step"], dev
 
 
 EXECUTIONS = ("receding", "ensemble")
@@ -134,9 +119,9 @@ def _trial(job: tuple) -> dict:
 
     checkpoint, device, task, seed, video, execution = job
     if checkpoint not in _LOADED:
-        _LOADED[checkpoint] = load_checkpoint(checkpoint, device)
-    model, config, _, dev = _LOADED[checkpoint]
-    r = rollout(model, task, task_names().index(task), seed, get_profile(config["profile"]), dev, video, execution)
+        _LOADED[checkpoint] = load_run(checkpoint, device)
+    model, spec, _, dev = _LOADED[checkpoint]
+    r = rollout(model, task, spec.task_index[task], seed, spec.profile, dev, video, execution)
     frames = r.pop("_frames")
     if video and frames:
         run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
@@ -161,13 +146,13 @@ def evaluate(
 
     from stair_bench import __version__
 
-    _, config, step, _ = load_checkpoint(checkpoint, device)
-    profile = get_profile(config["profile"])
+    _, spec, step, _ = load_run(checkpoint, device)
+    profile = spec.profile
     trials = profile.trials if trials is None else trials
     run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
     if execution not in EXECUTIONS:
         raise ConfigError(f"--execution must be one of {list(EXECUTIONS)}, got {execution!r}")
-    jobs = [(str(checkpoint), device, t, s, video, execution) for t in config["tasks"] for s in eval_seeds(trials)]
+    jobs = [(str(checkpoint), device, t, s, video, execution) for t in spec.tasks for s in eval_seeds(trials)]
     results = []
     with tqdm(total=len(jobs), desc="eval", disable=not progress) as bar:
         if workers <= 1:
@@ -184,14 +169,14 @@ def evaluate(
     import mujoco
 
     out = {
-        "policy": config["policy"]["name"],
-        "data": config["data"],
+        "policy": spec.preset.name,
+        "data": spec.data,
         "profile": profile.name,
-        "config_hash": config_hash(config),
+        "config_hash": spec.hash,
         "train_steps": step,
         "execution": execution,
-        "encoder": config.get("encoder"),
-        "data_files": config.get("data_files", []),
+        "encoder": spec.encoder,
+        "data_files": [f["path"] for f in spec.data_files],
         "versions": {
             "stair_bench": __version__,
             "torch": torch.__version__,

@@ -5,12 +5,8 @@ this measures the open-loop chunk error (mean |a - a*| in radians over the valid
 chunk) beside the error of holding the current joint positions, on all frames and on those of
 the alignment and the transport phase. For a STAIR run it also measures, per task:
 
-- `match`: the cosine between Stage II's predicted condition and the video condition;
-- `spread`: the mean cosine between the video conditions of different frames (near 1: the
-  condition has collapsed to one vector and carries little about the motion);
-- the chunk error with the predicted, the true, and a shuffled true condition (true conditions
-  of other frames). Shuffled as good as true means the expert ignores the condition, and STAIR
-  is then the baseline without its query tokens.
+- what the policy's own `diagnose` hook reports (STAIR: whether its expert uses its condition,
+  `StairPolicy.diagnose`); keys ending in `_error` are chunk errors like the others.
 
 Frames are drawn without replacement with a fixed seed, so two probes of a run agree. With
 held-out demos (new scenes, `generate --seed 500`) the same numbers measure generalisation.
@@ -23,28 +19,28 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from stair_bench.errors import ConfigError
+from stair_bench.harness.run import RunSpec
 
 
-def _files(config: dict, data_dir: str | Path | None, demos: str | Path | None) -> dict[str, Path]:
+def _files(spec: RunSpec, data_dir: str | Path | None, demos: str | Path | None) -> dict[str, Path]:
     """The run's training files, or with `demos` (a `generate --out` folder) its held-out ones."""
     from stair_bench.demos.generate import output_path
 
-    recorded = {Path(f).parent.name: Path(f) for f in config.get("data_files", [])}
+    recorded = {f["task"]: Path(f["path"]) for f in spec.data_files}
     out = {}
-    for task in config["tasks"]:
+    for task in spec.tasks:
         if demos is not None:
-            path = output_path(demos, task, config["data"])
-            hint = f"write them with `stair-bench generate --style {config['data']} --seed 500 --out {demos}`"
+            path = output_path(demos, task, spec.data)
+            hint = f"write them with `stair-bench generate --style {spec.data} --seed 500 --out {demos}`"
         else:
             path = recorded.get(task)
             if (path is None or not path.exists()) and data_dir is not None:
-                path = output_path(Path(data_dir) / config["profile"], task, config["data"])
+                path = output_path(Path(data_dir) / spec.profile.name, task, spec.data)
             hint = "pass --data-dir (the `train --data-dir`)"
         if path is None or not path.exists():
-            raise ConfigError(f"no {config['data']} demos of {task} at {path or '(not recorded)'}: {hint}")
+            raise ConfigError(f"no {spec.data} demos of {task} at {path or '(not recorded)'}: {hint}")
         out[task] = path
     return out
 
@@ -74,16 +70,13 @@ def probe(
     demos: str | Path | None = None,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """Per task: chunk errors (and, for STAIR, the condition checks) on `frames` frames of the
+    """Per task: chunk errors (and the policy's own diagnostics) on `frames` frames of the
     run's training demos, or of held-out demos in `demos` (the gap between the two is how much
     the policy memorised its scenes)."""
     from stair_bench.data.dataset import DemoDataset
-    from stair_bench.harness.evaluate import load_checkpoint
-    from stair_bench.harness.train import clip_offsets, task_names
+    from stair_bench.harness.checkpoint import load_run
 
-    model, config, step, dev = load_checkpoint(run, "cpu")
-    stair = config["policy"]["model"] == "stair"
-    all_tasks = task_names()
+    model, spec, step, dev = load_run(run, "cpu")
     rng = np.random.default_rng(seed)
 
     def noise() -> torch.Generator:  # the same flow noise for every chunk compared
@@ -91,20 +84,21 @@ def probe(
 
     out: dict[str, Any] = {
         "run": str(run),
-        "policy": config["policy"]["name"],
+        "policy": spec.preset.name,
         "step": step,
         "frames_from": "held-out demos" if demos is not None else "training demos",
+        "legend": model.diagnostics_legend,
         "tasks": {},
     }
-    for task, path in _files(config, data_dir, demos).items():
-        ds = DemoDataset(path, horizon=model.cfg.horizon, clip_offsets=clip_offsets(config["policy"]))
+    keys = dict.fromkeys(("images", "qpos", "actions", "action_mask", *model.batch_keys))
+    for task, path in _files(spec, data_dir, demos).items():
+        ds = DemoDataset(path, horizon=model.cfg.horizon, clip_offsets=model.clip_offsets)
         phase = np.concatenate([d["phase"] for d in ds.demos])  # samples are numbered demo by demo
         idx = _frames(phase, min(frames, len(ds)), rng)
         items = [ds[int(i)] for i in idx]
         aligned = torch.from_numpy(phase[idx] == 1).to(dev)
-        keys = ("images", "qpos", "actions", "action_mask", *(("clip",) if stair else ()))
         b = {k: torch.stack([it[k] for it in items]).to(dev) for k in keys}
-        b["task"] = torch.full((len(idx),), all_tasks.index(task), device=dev)
+        b["task"] = torch.full((len(idx),), spec.task_index[task], device=dev)
         target, mask = b["actions"], b["action_mask"].float()
         chunk = model.act(b, noise())
         hold = b["qpos"][:, None].expand_as(target)
@@ -117,29 +111,28 @@ def probe(
             "policy_alignment": _error(chunk, target, mask, aligned),
             "policy_transport": _error(chunk, target, mask, ~aligned),
         }
-        if stair:
-            tokens = model.encoder(b["images"], model.qpos_norm(b["qpos"]), b["task"])
-            predicted, true = model.query(tokens), model.dynamic_condition(b)
-            flat = F.normalize(true.flatten(1), dim=-1)
-            others = ~torch.eye(len(idx), dtype=torch.bool, device=dev)
-            shuffled = true[torch.roll(torch.arange(len(idx)), 1)]  # every frame gets another's
-            row |= {
-                "match": float(F.cosine_similarity(predicted, true, dim=-1).mean()),
-                "spread": float((flat @ flat.T)[others].mean()) if len(idx) > 1 else 1.0,
-                "with_true": _error(model.act_on(tokens, true, b["qpos"], noise()), target, mask),
-                "with_shuffled": _error(model.act_on(tokens, shuffled, b["qpos"], noise()), target, mask),
-            }
+        row |= model.diagnose(b, lambda c, target=target, mask=mask: _error(c, target, mask), noise)
         out["tasks"][task] = row
     return out
 
 
 def format_probe(result: dict[str, Any]) -> str:
-    """A fixed-width table: one line per task, errors in milliradians."""
+    """A fixed-width table: one line per task, errors in milliradians; a policy's diagnostics
+    (`Policy.diagnose`) as extra columns, with its legend below."""
     rows = result["tasks"]
-    stair = any("match" in r for r in rows.values())
+    standard = {
+        "frames",
+        "alignment_frames",
+        "hold",
+        "hold_alignment",
+        "policy",
+        "policy_alignment",
+        "policy_transport",
+    }
+    extra = list(dict.fromkeys(k for r in rows.values() for k in r if k not in standard))
+    names = {k: k.removesuffix("_error") for k in extra}
     head = f"{'task':16s} {'frames':>6s} {'hold':>7s} {'policy':>7s} {'align (hold)':>13s} {'transp':>7s}"
-    if stair:
-        head += f" {'true':>7s} {'shuffled':>8s} {'match':>6s} {'spread':>6s}"
+    head += "".join(f" {names[k]:>8s}" for k in extra)
     lines = [
         f"{result['policy']} at step {result['step']}: open-loop chunk error (mrad) on {result['frames_from']}",
         head,
@@ -148,17 +141,15 @@ def format_probe(result: dict[str, Any]) -> str:
         line = f"{task:16s} {r['frames']:6d} {1e3 * r['hold']:7.1f} {1e3 * r['policy']:7.1f}"
         align = f"{1e3 * r['policy_alignment']:.1f} ({1e3 * r['hold_alignment']:.1f})"
         line += f" {align:>13s} {1e3 * r['policy_transport']:7.1f}"
-        if stair:
-            line += f" {1e3 * r['with_true']:7.1f} {1e3 * r['with_shuffled']:8.1f} {r['match']:6.3f} {r['spread']:6.3f}"
+        for k in extra:
+            v = r.get(k, float("nan"))
+            line += f" {1e3 * v:8.1f}" if k.endswith("_error") else f" {v:8.3f}"
         lines.append(line)
     lines.append(
-        "hold: holding the current joint positions; policy: the policy's chunk (STAIR: with its predicted "
-        "condition, as at inference), on all frames and on those of the alignment (beside holding still "
-        "there) / transport phase (half the frames are drawn from each)"
+        "hold: holding the current joint positions; policy: the policy's chunk (as at inference), on all "
+        "frames and on those of the alignment (beside holding still there) / transport phase (half the "
+        "frames are drawn from each)"
     )
-    if stair:
-        lines.append(
-            "true / shuffled: STAIR's chunk with the video condition of this / another frame; "
-            "match: cosine(predicted, true); spread: mean cosine between frames' conditions"
-        )
+    if extra and result.get("legend"):
+        lines.append(result["legend"])
     return "\n".join(lines)

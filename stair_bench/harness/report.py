@@ -152,10 +152,10 @@ def dataset_rows(files: list[str], resample: tuple[int, float] | None) -> list[d
 
 
 def resample_setting() -> tuple[int, float]:
-    from stair_bench.harness.config import load_preset
+    from stair_bench.policy.registry import load_preset
 
-    rs = load_preset("resample").get("resample", {})
-    return int(rs.get("radius", 3)), float(rs.get("lambda", 1.0))
+    rs = load_preset("resample").resample
+    return rs.radius, rs.lambda_
 
 
 def plot_levels(entries: list[tuple[str, dict, dict]], out: Path, title: str) -> None:
@@ -246,6 +246,7 @@ def report(
     the data files they trained on; for results that do not, `data_dir` (the `--data-dir` of
     training) is searched for `<profile>/<task>/<data>.h5`."""
     from stair_bench.data.stats import format_stats, plot_stats, public
+    from stair_bench.env import capture_range
     from stair_bench.paths import atomic_write
 
     runs_dir = Path(runs_dir)
@@ -340,7 +341,7 @@ def report(
             ]
             summary[f"{profile}_data"] = [public(s) for s in stats]
             if figures:
-                plot_stats(stats, out / f"coverage_{profile}.png")
+                plot_stats(stats, out / f"coverage_{profile}.png", {s["task"]: capture_range(s["task"]) for s in stats})
                 lines += [f"![Fig. 4-style coverage](coverage_{profile}.png)", ""]
                 alpha = {(s["task"], s["style"]): s["alpha"] for s in stats}
                 points = [

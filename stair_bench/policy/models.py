@@ -12,33 +12,15 @@ actions (B, H, 14), action_mask (B, H), task (B,) task index, optional weight (B
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from torch import nn
 
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
+from stair_bench.policy.base import ModelConfig, Policy, PolicyConfig
 from stair_bench.policy.encoder import ObservationEncoder
 from stair_bench.policy.query import QFormer
 
-
-@dataclasses.dataclass
-class ModelConfig:
-    n_cameras: int = 3
-    n_tasks: int = 8
-    action_dim: int = 14
-    horizon: int = 16
-    dim: int = 128
-    cnn_width: int = 32
-    grid: int = 4
-    queries: int = 8
-    query_layers: int = 2
-    expert_layers: int = 4
-    heads: int = 4
-    flow_steps: int = 10
-    relative_actions: bool = True  # learn chunks as offsets from the current qpos (ActionCodec)
-    vae_base_dim: int = 16  # STAIR's small video VAE (without Wan 2.1 weights)
-    video_size: int = 0  # STAIR clips resized to this before the VAE (0: the images' size)
+__all__ = ["ActionCodec", "BCPolicy", "ChunkPolicy", "ModelConfig", "Normalizer", "weighted_mean"]
 
 
 class Normalizer(nn.Module):
@@ -101,16 +83,21 @@ def weighted_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torc
     return (w * per_sample).sum() / w.sum().clamp(min=1e-8)
 
 
-class ChunkPolicy(nn.Module):
-    def __init__(self, cfg: ModelConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
+OBSERVATION_ENCODER = "observation: CNN + GroupNorm per camera, from scratch"
+
+
+class ChunkPolicy(Policy):
+    def __init__(self, cfg: ModelConfig, options: PolicyConfig | None = None) -> None:
+        super().__init__(cfg, options)
         self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
         self.query = QFormer(cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
         self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.dim, cfg.expert_layers, cfg.heads)
         self.flow = FlowMatching(steps=cfg.flow_steps)
         self.qpos_norm = Normalizer(cfg.action_dim)
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
+
+    def describe(self) -> str:
+        return OBSERVATION_ENCODER
 
     def context(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
@@ -127,16 +114,18 @@ class ChunkPolicy(nn.Module):
         return self.action_norm.decode(self.flow.sample(self.expert, self.context(batch), generator), batch["qpos"])
 
 
-class BCPolicy(nn.Module):
-    def __init__(self, cfg: ModelConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
+class BCPolicy(Policy):
+    def __init__(self, cfg: ModelConfig, options: PolicyConfig | None = None) -> None:
+        super().__init__(cfg, options)
         self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
         self.head = nn.Sequential(
             nn.Linear(cfg.dim, 4 * cfg.dim), nn.SiLU(), nn.Linear(4 * cfg.dim, cfg.horizon * cfg.action_dim)
         )
         self.qpos_norm = Normalizer(cfg.action_dim)
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
+
+    def describe(self) -> str:
+        return OBSERVATION_ENCODER
 
     def _predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])

@@ -3,7 +3,7 @@
 * Video encoder: the Wan VAE design (diffusers' `AutoencoderKLWan`). Wan 2.1 weights are
   loaded from a local path when given; otherwise a small AutoencoderKLWan is pre-trained on
   the benchmark's own demo clips (reconstruction) and then frozen. Which one was used is
-  recorded with every result (`encoder_name`).
+  recorded with every result (`describe`).
 * Projector: a 3D convolution over the VAE latent of the clip at offsets Delta around the
   chunk, then a Q-Former -> K tokens; an MLP turns them into the dynamic condition.
 * Stage I: the action expert is conditioned on (observation tokens, dynamic condition); the
@@ -17,14 +17,41 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
+from stair_bench.policy.base import Budget, ModelConfig, Policy, PolicyConfig, TrainingData
 from stair_bench.policy.encoder import ObservationEncoder
-from stair_bench.policy.models import ActionCodec, ModelConfig, Normalizer, weighted_mean
+from stair_bench.policy.models import OBSERVATION_ENCODER, ActionCodec, Normalizer, weighted_mean
 from stair_bench.policy.query import QFormer
+
+
+@dataclasses.dataclass(frozen=True)
+class StairConfig(PolicyConfig):
+    """The `[stair]` table of a preset."""
+
+    clip_offsets: tuple[int, ...] = (-8, -4, 0, 4, 8)  # control steps of the clip around the chunk's start
+    stage1_fraction: float = 0.5  # share of the training steps in Stage I, then Stage II
+    lambda_dyn: float = 1.0  # weight of Stage II's 1 - cosine term
+    vae_path: str = ""  # a local Wan 2.1 VAE (diffusers format); empty: pre-train a small one on the demos
+    cache_latents: bool = True  # encode every training clip once with the frozen VAE (float16, in memory)
+    vae_lr_scale: float = 3.0  # the small VAE's pre-training learning rate, in units of the profile's
+    table: ClassVar[str] = "stair"
+
+    def __post_init__(self) -> None:
+        from stair_bench.errors import ConfigError
+
+        if not 0.0 <= self.stage1_fraction <= 1.0:
+            raise ConfigError(f"[stair] stage1_fraction must be in [0, 1], got {self.stage1_fraction}")
+        if not self.clip_offsets:
+            raise ConfigError("[stair] clip_offsets must name at least one frame")
 
 
 def small_wan_vae(z_dim: int = 8, base_dim: int = 16):
@@ -95,10 +122,18 @@ class Projector(nn.Module):
         return self.qformer(tokens)
 
 
-class StairPolicy(nn.Module):
-    def __init__(self, cfg: ModelConfig, vae_path: str | None = None, lambda_dyn: float = 1.0) -> None:
-        super().__init__()
-        self.cfg = cfg
+class StairPolicy(Policy):
+    """STAIR, with its training recipe: `prepare` pre-trains the small video VAE (when no Wan
+    weights are given) and caches the clips' latents, `on_step` switches to Stage II."""
+
+    config_class = StairConfig
+    options: StairConfig
+
+    def __init__(self, cfg: ModelConfig, options: StairConfig | None = None) -> None:
+        super().__init__(cfg, options)
+        vae_path = self.options.vae_path or None
+        self.clip_offsets = tuple(self.options.clip_offsets)
+        self.batch_keys = (*Policy.batch_keys, "clip")
         self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
         self.query = QFormer(cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
         self.video = VideoEncoder(vae_path, base_dim=cfg.vae_base_dim, size=cfg.video_size)
@@ -108,13 +143,66 @@ class StairPolicy(nn.Module):
         self.flow = FlowMatching(steps=cfg.flow_steps)
         self.qpos_norm = Normalizer(cfg.action_dim)
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
-        self.lambda_dyn = lambda_dyn
+        self.lambda_dyn = self.options.lambda_dyn
         self.stage = 1
         self.video.freeze()
 
-    @property
-    def encoder_name(self) -> str:
-        return self.video.name
+    def describe(self) -> str:
+        return f"{OBSERVATION_ENCODER}; video: {self.video.name}"
+
+    # --- the training recipe ------------------------------------------------------------------
+    def prepare(self, data: TrainingData, budget: Budget, fresh: bool) -> dict[str, Any]:
+        """Pre-train the small video VAE on demo clips and freeze it (a fresh run without Wan
+        weights); then, with `cache_latents`, encode every training clip once."""
+        log: dict[str, Any] = {}
+        if fresh and not self.options.vae_path:
+            loss = self.pretrain_video(
+                data, budget.pretrain_steps, budget.pretrain_batch, budget.lr * self.options.vae_lr_scale
+            )
+            log = {"vae_steps": budget.pretrain_steps, "vae_reconstruction_loss": loss}
+        if self.options.cache_latents:
+            data.attach("latent", self.cache_latents(data), replaces="clip")
+        return log
+
+    def on_step(self, step: int, total: int) -> None:
+        if self.stage == 1 and step >= int(self.options.stage1_fraction * total):
+            self.start_stage_two()
+
+    def pretrain_video(self, data: TrainingData, steps: int, batch: int, lr: float) -> float:
+        """Reconstruction pre-training of the small video VAE on the demo clips, then frozen;
+        returns the mean reconstruction loss of the last 10% of steps."""
+        from tqdm import tqdm
+
+        vae = self.video
+        vae.vae.requires_grad_(True)
+        vae.vae.train()
+        opt = torch.optim.AdamW(vae.vae.parameters(), lr=lr)
+        device = next(self.parameters()).device
+        losses = []
+        for _ in tqdm(range(steps), desc="pre-train video VAE", disable=None):
+            clip = data.next()["clip"][:batch, :, 0].to(device)
+            loss = vae.reconstruction_loss(clip)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        vae.freeze()
+        return float(np.mean(losses[-max(1, steps // 10) :])) if losses else float("nan")
+
+    @torch.no_grad()
+    def cache_latents(self, data: TrainingData, chunk: int = 64) -> torch.Tensor:
+        """The frozen video encoder's latent of every sample's clip, once (float16): STAIR then
+        trains at the baseline's speed. Memory: samples x latent size (~220 MB for the cpu profile)."""
+        from tqdm import tqdm
+
+        device = next(self.parameters()).device
+        n = len(data.dataset)
+        out = []
+        for start in tqdm(range(0, n, chunk), desc="cache video latents", disable=None):
+            items = [data.dataset[i] for i in range(start, min(start + chunk, n))]
+            clip = torch.stack([it["clip"] for it in items])[:, :, 0].to(device)
+            out.append(self.video.encode(clip).to(torch.float16).cpu())
+        return torch.cat(out).to(device)
 
     def frozen_pathway(self) -> list[nn.Module]:
         """What Stage II freezes: video encoder, projector, condition MLP."""
@@ -163,6 +251,35 @@ class StairPolicy(nn.Module):
     def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
         return self.act_on(tokens, self.query(tokens), batch["qpos"], generator)
+
+    diagnostics_legend: ClassVar[str] = (
+        "true / shuffled: STAIR's chunk with the video condition of this / another frame; "
+        "match: cosine(predicted, true); spread: mean cosine between frames' conditions"
+    )
+
+    @torch.no_grad()
+    def diagnose(
+        self,
+        batch: dict[str, torch.Tensor],
+        error: Callable[[torch.Tensor], float],
+        noise: Callable[[], torch.Generator],
+    ) -> dict[str, float]:
+        """Does the expert use its condition? `match`: cosine between Stage II's predicted
+        condition and the video one; `spread`: mean cosine between the video conditions of
+        different frames (near 1: collapsed); the chunk error under the true condition and under
+        a shuffled one (other frames'): shuffled as good as true means the condition is ignored."""
+        tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
+        predicted, true = self.query(tokens), self.dynamic_condition(batch)
+        n = len(true)
+        flat = F.normalize(true.flatten(1), dim=-1)
+        others = ~torch.eye(n, dtype=torch.bool, device=true.device)
+        shuffled = true[torch.roll(torch.arange(n), 1)]  # every frame gets another's
+        return {
+            "match": float(F.cosine_similarity(predicted, true, dim=-1).mean()),
+            "spread": float((flat @ flat.T)[others].mean()) if n > 1 else 1.0,
+            "true_error": error(self.act_on(tokens, true, batch["qpos"], noise())),
+            "shuffled_error": error(self.act_on(tokens, shuffled, batch["qpos"], noise())),
+        }
 
     @torch.no_grad()
     def act_on(

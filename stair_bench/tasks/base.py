@@ -11,53 +11,18 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-import math
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import ClassVar, Literal
 
 import mujoco
 import numpy as np
 
-from stair_bench.robot import DualArm, load_platform
-
-if TYPE_CHECKING:
-    from stair_bench.demos.plan import Segment
+from stair_bench.geometry import set_free_pose
+from stair_bench.robot import CONTROL_HZ, DualArm, load_platform
+from stair_bench.tasks.plan import Insertion, Segment
 
 Level = Literal["easy", "middle", "hard", "reference"]
 LEVELS: tuple[str, ...] = ("easy", "middle", "hard")
-CONTROL_HZ = 30
-
-
-@dataclasses.dataclass(frozen=True)
-class Grip:
-    """An object held in one gripper, and how: what state construction and plans need."""
-
-    side: str
-    body: str
-    tcp_in_object: np.ndarray  # (4, 4) TCP pose in the object's frame while held
-    width: float  # object thickness between the finger pads [m]
-
-
-@dataclasses.dataclass(frozen=True)
-class Insertion:
-    """The task's decisive motion, in the target's terms.
-
-    The contact-fidelity tests drive the real arm through it (aligned, and offset by twice the
-    capture range), and the scripted plans build their alignment segment on it.
-    """
-
-    grip: Grip
-    goal: np.ndarray  # (4, 4) world pose of the held object once placed / fully inserted
-    approach: np.ndarray  # (3,) world unit vector of the final motion (e.g. straight down)
-    start_distance: float  # [m] before the goal along `approach`, where the final motion starts
-    clearance: float  # [m] capture range: the largest lateral offset that still goes in (clearance + lead-in)
-    offset_dir: np.ndarray  # (3,) world unit vector in which the capture range is smallest
-    done: str  # the key condition that turns true once the object is in / placed
-    overshoot: float = 0.005  # [m] the push commands this far past the goal
-    angle_tolerance: float | None = None  # [rad] largest misorientation that still goes in, if tight
-    angle_axis: np.ndarray | None = None  # (3,) world axis of that misorientation
-    support: Grip | None = None  # an object the other arm holds still meanwhile
-    support_pose: np.ndarray | None = None  # (4, 4) its world pose
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,7 +133,7 @@ class Task(abc.ABC):
         raise NotImplementedError(f"task {self.name!r} defines no insertion")
 
     def plan(self, data: mujoco.MjData) -> Iterator[Segment]:
-        """The scripted demonstration: a generator of `demos.plan.Segment`s, resumed after each
+        """The scripted demonstration: a generator of `tasks.plan.Segment`s, resumed after each
         one has run, so it plans from the object poses of that moment. Every paper task has one."""
         raise NotImplementedError(f"task {self.name!r} has no scripted plan")
 
@@ -212,93 +177,7 @@ class ContactProbe:
         return out
 
 
-def pose_matrix(pos, quat) -> np.ndarray:
-    """(4, 4) homogeneous transform from a position and a (w, x, y, z) quaternion."""
-    t = np.eye(4)
-    m = np.zeros(9)
-    mujoco.mju_quat2Mat(m, np.asarray(quat, float))
-    t[:3, :3] = m.reshape(3, 3)
-    t[:3, 3] = pos
-    return t
-
-
-def frame_pose(rot: np.ndarray, pos) -> np.ndarray:
-    """(4, 4) homogeneous transform from a 3x3 rotation and a position."""
-    t = np.eye(4)
-    t[:3, :3], t[:3, 3] = rot, pos
-    return t
-
-
-def z_angle(data: mujoco.MjData, body_a: int, body_b: int) -> float:
-    """Angle [rad] between two bodies' z axes (how far a part is off its target's axis)."""
-    a, b = data.xmat[body_a].reshape(3, 3)[:, 2], data.xmat[body_b].reshape(3, 3)[:, 2]
-    return float(np.arccos(np.clip(a @ b, -1, 1)))
-
-
-def matrix_quat(rot: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) quaternion of a 3x3 rotation matrix."""
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.asarray(rot, float).ravel())
-    return q
-
-
-def body_pose(data: mujoco.MjData, body: int) -> np.ndarray:
-    """(4, 4) world pose of a body."""
-    t = np.eye(4)
-    t[:3, :3] = data.xmat[body].reshape(3, 3)
-    t[:3, 3] = data.xpos[body]
-    return t
-
-
-def set_free_pose(data: mujoco.MjData, qpos_adr: int, pose: np.ndarray) -> None:
-    """Write a (4, 4) world pose into a free joint's qpos."""
-    data.qpos[qpos_adr : qpos_adr + 3] = pose[:3, 3]
-    data.qpos[qpos_adr + 3 : qpos_adr + 7] = matrix_quat(pose[:3, :3])
-
-
-def tilt_angle(rot: np.ndarray, axis: int = 2) -> float:
-    """Angle [rad] between a body axis (default z) and world z."""
-    return float(np.arccos(np.clip(rot[2, axis], -1.0, 1.0)))
-
-
 def heading_from_base(side: str, xy) -> float:
     """Direction [rad] from an arm's base to a point on the table, about world z."""
     base = load_platform().arm_base_pos[side]
     return float(np.arctan2(xy[1] - base[1], xy[0] - base[0]))
-
-
-def tilted_down(heading: float, yaw: float = 0.0, pitch: float = np.deg2rad(-30.0)) -> np.ndarray:
-    """TCP rotation of a gripper pointing at the table with its tip tilted away from the arm's
-    base along `heading` (the PiPER's wrist reaches the table this way, see DESIGN), turned
-    by `yaw` about its own axis. At yaw 0 the fingers close across the heading."""
-    down = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
-    c, s = np.cos(pitch), np.sin(pitch)
-    ry = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    return yaw_matrix(heading) @ ry @ down @ yaw_matrix(yaw)
-
-
-def axis_frame(z_axis: np.ndarray, x_hint=(1.0, 0.0, 0.0)) -> np.ndarray:
-    """3x3 frame with the given z axis and x as close to `x_hint` (world x) as it can be: the
-    frame of a round target, whose own yaw means nothing, so pose errors are comparable.
-    Plain float arithmetic: the tasks call it every control step."""
-    zx, zy, zz = (float(v) for v in z_axis)
-    n = math.sqrt(zx * zx + zy * zy + zz * zz)
-    zx, zy, zz = zx / n, zy / n, zz / n
-    hx, hy, hz = x_hint
-    d = hx * zx + hy * zy + hz * zz
-    xx, xy, xz = hx - d * zx, hy - d * zy, hz - d * zz
-    n = math.sqrt(xx * xx + xy * xy + xz * xz)
-    xx, xy, xz = xx / n, xy / n, xz / n
-    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
-
-
-def yaw_matrix(a: float) -> np.ndarray:
-    """3x3 rotation by `a` [rad] about z."""
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def yaw_quat(yaw: float) -> np.ndarray:
-    """Quaternion (w, x, y, z) of a rotation by `yaw` [rad] about world z."""
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])

@@ -34,22 +34,12 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.demos import plan
-from stair_bench.demos.plan import Segment
-from stair_bench.tasks import register
-from stair_bench.tasks.base import (
-    ContactProbe,
-    Evaluation,
-    Grip,
-    Insertion,
-    Task,
-    body_pose,
-    frame_pose,
-    pose_matrix,
-    tilted_down,
-    yaw_quat,
-)
+from stair_bench.geometry import body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat
+from stair_bench.tasks import plan
+from stair_bench.tasks.base import ContactProbe, Evaluation, Task
 from stair_bench.tasks.objects import BRASS, METAL, WOOD, Part
+from stair_bench.tasks.plan import Grip, Insertion, Segment
+from stair_bench.tasks.registry import register
 
 COIN_R, COIN_HALF = 0.0125, 0.0011
 SAFE_HALF = (0.05, 0.04)

@@ -31,25 +31,12 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.demos import plan
-from stair_bench.demos.plan import Segment
-from stair_bench.tasks import register
-from stair_bench.tasks.base import (
-    ContactProbe,
-    Evaluation,
-    Grip,
-    Insertion,
-    Task,
-    axis_frame,
-    body_pose,
-    frame_pose,
-    heading_from_base,
-    pose_matrix,
-    tilted_down,
-    yaw_quat,
-    z_angle,
-)
+from stair_bench.geometry import axis_frame, body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat, z_angle
+from stair_bench.tasks import plan
+from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
 from stair_bench.tasks.objects import CERAMIC, PLANT, Material, Part
+from stair_bench.tasks.plan import Grip, Insertion, Segment
+from stair_bench.tasks.registry import register
 
 STEM_R, STEM_LEN, HEAD_R = 0.003, 0.13, 0.012
 VASE_R, VASE_FLOOR, VASE_BODY_TOP, NECK_TOP = 0.023, 0.008, 0.060, 0.070

@@ -32,25 +32,12 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.demos import plan
-from stair_bench.demos.plan import Segment
-from stair_bench.tasks import register
-from stair_bench.tasks.base import (
-    ContactProbe,
-    Evaluation,
-    Grip,
-    Insertion,
-    Task,
-    axis_frame,
-    body_pose,
-    frame_pose,
-    heading_from_base,
-    pose_matrix,
-    tilted_down,
-    yaw_quat,
-    z_angle,
-)
+from stair_bench.geometry import axis_frame, body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat, z_angle
+from stair_bench.tasks import plan
+from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
 from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
+from stair_bench.tasks.plan import Grip, Insertion, Segment
+from stair_bench.tasks.registry import register
 
 PEN_R, PEN_LEN = 0.005, 0.140
 CAP_BORE, CAP_WALL, CAP_DEPTH, CAP_LEN = 0.0056, 0.0015, 0.035, 0.038

@@ -22,8 +22,9 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.tasks import register
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task, yaw_quat
+from stair_bench.geometry import yaw_quat
+from stair_bench.tasks.base import ContactProbe, Evaluation, Task
+from stair_bench.tasks.registry import register
 
 HALF_SIZE_M = 0.02
 MASS_KG = 0.05

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-from stair_bench.tasks.base import pose_matrix
+from stair_bench.geometry import pose_matrix
 
 #: Stiff contact: time constant 4 ms (>= 2 timesteps at the 2 ms step; MuJoCo needs that to
 #: stay stable), impedance 0.99 -> 0.999 over 0.5 mm of penetration.

@@ -40,24 +40,12 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.demos import plan
-from stair_bench.demos.plan import Segment
-from stair_bench.tasks import register
-from stair_bench.tasks.base import (
-    ContactProbe,
-    Evaluation,
-    Grip,
-    Insertion,
-    Task,
-    body_pose,
-    frame_pose,
-    heading_from_base,
-    pose_matrix,
-    tilted_down,
-    yaw_matrix,
-    yaw_quat,
-)
+from stair_bench.geometry import body_pose, frame_pose, pose_matrix, tilted_down, yaw_matrix, yaw_quat
+from stair_bench.tasks import plan
+from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
 from stair_bench.tasks.objects import BRASS, METAL, PLASTIC, WOOD, Material, Part
+from stair_bench.tasks.plan import Grip, Insertion, Segment
+from stair_bench.tasks.registry import register
 
 # Collision groups: (contype, conaffinity). MuJoCo collides a, b if a.type & b.aff or b.type & a.aff.
 # Everything else in the scene (arms, table, shell, shackle) is (1, 1).

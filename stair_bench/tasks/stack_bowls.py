@@ -29,25 +29,12 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.demos import plan
-from stair_bench.demos.plan import Segment
-from stair_bench.tasks import register
-from stair_bench.tasks.base import (
-    ContactProbe,
-    Evaluation,
-    Grip,
-    Insertion,
-    Task,
-    axis_frame,
-    body_pose,
-    heading_from_base,
-    pose_matrix,
-    tilt_angle,
-    tilted_down,
-    yaw_quat,
-    z_angle,
-)
+from stair_bench.geometry import axis_frame, body_pose, pose_matrix, tilt_angle, tilted_down, yaw_quat, z_angle
+from stair_bench.tasks import plan
+from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
 from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
+from stair_bench.tasks.plan import Grip, Insertion, Segment
+from stair_bench.tasks.registry import register
 
 LARGE = {"floor_r": 0.055, "flare": 0.020, "height": 0.050, "wall": 0.004}
 SMALL = {"floor_r": 0.035, "flare": 0.012, "height": 0.040, "wall": 0.005}

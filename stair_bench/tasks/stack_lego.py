@@ -32,23 +32,12 @@ import mujoco
 import numpy as np
 import trimesh
 
-from stair_bench.demos import plan
-from stair_bench.demos.plan import Segment
-from stair_bench.tasks import register
-from stair_bench.tasks.base import (
-    ContactProbe,
-    Evaluation,
-    Grip,
-    Insertion,
-    Task,
-    body_pose,
-    heading_from_base,
-    pose_matrix,
-    tilted_down,
-    yaw_matrix,
-    yaw_quat,
-)
+from stair_bench.geometry import body_pose, pose_matrix, tilted_down, yaw_matrix, yaw_quat
+from stair_bench.tasks import plan
+from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
 from stair_bench.tasks.objects import HOLLOW_PLASTIC, PLASTIC, Part
+from stair_bench.tasks.plan import Grip, Insertion, Segment
+from stair_bench.tasks.registry import register
 
 UNIT = 0.0192  # Duplo brick height
 HALF = 0.0159  # half of the 2x2 footprint

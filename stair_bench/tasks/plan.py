@@ -1,4 +1,4 @@
-"""Scripted plans: segments of per-arm TCP waypoints and gripper commands.
+"""The plan vocabulary of the tasks: grips, insertions and segments of per-arm TCP waypoints and gripper commands.
 
 A task's `plan(data)` is a generator of `Segment`s. It is resumed only after the previous
 segment has been executed, so every target is computed from the object poses of that moment
@@ -16,7 +16,8 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from stair_bench.tasks.base import CONTROL_HZ, Grip, Insertion, body_pose
+from stair_bench.geometry import body_pose
+from stair_bench.robot import CONTROL_HZ
 
 HZ = CONTROL_HZ
 Phase = Literal["transport", "alignment"]
@@ -30,6 +31,38 @@ RELEASE_PAUSE = 0.3  # [s] for the fingers to open
 ENTRY_MARGIN = 0.004  # [m] a fluent approach stops this far before first contact
 PRESS_SHORT = 0.001  # [m] an insertion this far short of its goal is pushed on...
 PRESS_TRIES = 2  # ...at most this many more times
+
+
+@dataclasses.dataclass(frozen=True)
+class Grip:
+    """An object held in one gripper, and how: what state construction and plans need."""
+
+    side: str
+    body: str
+    tcp_in_object: np.ndarray  # (4, 4) TCP pose in the object's frame while held
+    width: float  # object thickness between the finger pads [m]
+
+
+@dataclasses.dataclass(frozen=True)
+class Insertion:
+    """The task's decisive motion, in the target's terms.
+
+    The contact-fidelity tests drive the real arm through it (aligned, and offset by twice the
+    capture range), and the scripted plans build their alignment segment on it.
+    """
+
+    grip: Grip
+    goal: np.ndarray  # (4, 4) world pose of the held object once placed / fully inserted
+    approach: np.ndarray  # (3,) world unit vector of the final motion (e.g. straight down)
+    start_distance: float  # [m] before the goal along `approach`, where the final motion starts
+    clearance: float  # [m] capture range: the largest lateral offset that still goes in (clearance + lead-in)
+    offset_dir: np.ndarray  # (3,) world unit vector in which the capture range is smallest
+    done: str  # the key condition that turns true once the object is in / placed
+    overshoot: float = 0.005  # [m] the push commands this far past the goal
+    angle_tolerance: float | None = None  # [rad] largest misorientation that still goes in, if tight
+    angle_axis: np.ndarray | None = None  # (3,) world axis of that misorientation
+    support: Grip | None = None  # an object the other arm holds still meanwhile
+    support_pose: np.ndarray | None = None  # (4, 4) its world pose
 
 
 @dataclasses.dataclass(frozen=True)

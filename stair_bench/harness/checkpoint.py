@@ -1,0 +1,67 @@
+"""Checkpoints: the model, optimiser, sampler and RNG states and the run's config in one file,
+written by rename (`paths.atomic_write`), read back with one-line errors for damaged, foreign
+and other-version files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from stair_bench.errors import ConfigError
+from stair_bench.harness.run import RunSpec
+from stair_bench.paths import atomic_write
+from stair_bench.policy.base import Policy
+
+
+def pick_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def read_checkpoint(path: Path, dev) -> dict:
+    """A checkpoint's state, or a one-line error for a damaged or foreign file."""
+    try:
+        state = torch.load(path, map_location=dev, weights_only=False)
+    except Exception as e:  # torch raises pickle, zip and runtime errors for damaged files
+        raise ConfigError(f"{path}: not a readable checkpoint ({type(e).__name__}); delete it to retrain") from None
+    if not isinstance(state, dict) or not {"model", "config", "step"} <= state.keys():
+        raise ConfigError(f"{path}: not a stair-bench checkpoint (no model, config and step); delete it to retrain")
+    return state
+
+
+def restore_model(model: torch.nn.Module, state: dict, path: Path) -> None:
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as e:
+        first = str(e).splitlines()[0]
+        raise ConfigError(
+            f"{path}: its parameters do not fit this version's model ({first}); retrain it, or evaluate it "
+            "with the stair-bench version that wrote it"
+        ) from None
+
+
+def checkpoint_file(path: str | Path) -> Path:
+    path = Path(path)
+    ckpt = path / "checkpoint.pt" if path.is_dir() else path
+    if not ckpt.exists():
+        raise ConfigError(f"{ckpt}: no checkpoint; train one with `stair-bench train`")
+    return ckpt
+
+
+def load_run(path: str | Path, device: str = "auto") -> tuple[Policy, RunSpec, int, torch.device]:
+    """A trained run's policy (eval mode), its recorded spec, its step and the device."""
+    ckpt = checkpoint_file(path)
+    dev = pick_device(device)
+    state = read_checkpoint(ckpt, dev)
+    spec = RunSpec.from_json(state["config"], str(ckpt))
+    model = spec.preset.build(spec.model_config).to(dev)
+    restore_model(model, state, ckpt)
+    model.eval()
+    return model, spec, state["step"], dev

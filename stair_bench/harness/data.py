@@ -1,0 +1,158 @@
+"""The training data of a run: demo files checked against what the run needs (generated when
+missing, completed when short), and the batches drawn from them."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from stair_bench.data.dataset import DemoDataset
+from stair_bench.data.reader import DemoFile, check_header, recorded_header
+from stair_bench.data.resample import ResampleConfig, frame_weights
+from stair_bench.data.store import parts_dir
+from stair_bench.demos.generate import generate, generator_header, output_path
+from stair_bench.errors import ConfigError
+from stair_bench.harness.config import Profile
+
+DATA_CONDITIONS = ("fluent", "deliberate")
+
+
+def default_workers() -> int:
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+def ensure_data(tasks: Sequence[str], style: str, profile: Profile, out: Path, progress: bool = True) -> list[Path]:
+    """The demo files a profile trains on, `out/<task>/<style>.h5`: generated when missing,
+    completed when short. A file is used only if its own header says it was generated for this
+    (task, style, seed, image size) with the profile's cameras; otherwise a one-line error, never
+    training on other data."""
+    obs = profile.observation
+    paths = []
+    for task in tasks:
+        path = output_path(out, task, style)
+        header = generator_header(task, style, image_size=obs["image_size"])
+        fix = f"delete it to regenerate it, or pass another --data-dir than {out.parent}"
+        count = 0
+        if path.exists():
+            with DemoFile(path) as f:
+                check_header(f.file, path, header, fix)
+                missing = [c for c in obs["cameras"] if c not in f.cameras]
+                if missing:
+                    raise ConfigError(f"{path} has no {missing} images (it has {f.cameras}); {fix}")
+                count = len(f)
+        if count < profile.episodes or parts_dir(path).exists():
+            generate(task, style, profile.episodes, out=out, image_size=obs["image_size"], workers=default_workers(),
+                     progress=progress)  # fmt: skip
+        paths.append(path)
+    return paths
+
+
+def describe_files(paths: Sequence[Path], episodes: int) -> list[dict[str, Any]]:
+    """What a run records of its data: each file's task, style, generator settings, how many of
+    its demos the run uses, and where it was (the path is not part of the run's identity)."""
+    out = []
+    for path in paths:
+        with DemoFile(path) as f:
+            head = recorded_header(f.file, ("task", "style", "config"))
+            out.append({**head, "episodes": min(episodes, len(f)), "path": str(Path(path).resolve())})
+    return out
+
+
+def fits_in_memory(files: Sequence[Path], image_size: int, share: float = 0.25) -> bool:
+    """Whether the decoded images of `files` take under `share` of the free memory. Training
+    then decodes them once up front instead of inflating every frame at every draw, which on
+    2 cores costs about a third of a training step."""
+    frames = 0
+    for path in files:
+        with DemoFile(path) as f:
+            frames += sum(int(f.info(i)["num_samples"]) for i in range(len(f))) * len(f.cameras)
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not Linux: stay on disk
+        return False
+    return frames * image_size * image_size * 3 < share * free
+
+
+class Batches:
+    """Endless shuffled batches of the datasets' samples (numbered dataset by dataset, demo by
+    demo, as ConcatDataset does), with the preset's resample weights; `task_index[i]` is the
+    instruction index of dataset i's task."""
+
+    def __init__(
+        self,
+        datasets: Sequence[DemoDataset],
+        resample: ResampleConfig,
+        batch_size: int,
+        seed: int,
+        keys: Sequence[str],
+        task_index: Sequence[int],
+    ) -> None:
+        self.dataset = torch.utils.data.ConcatDataset(datasets)
+        self.task_of = np.concatenate([np.full(len(d), task_index[i]) for i, d in enumerate(datasets)])
+        self.batch_size = batch_size
+        self.keys = tuple(keys)
+        self.attached: dict[str, torch.Tensor] = {}  # per-sample values a policy cached (attach)
+        self.rng = np.random.default_rng(seed)
+        # Per-frame weights (Eq. 2's, or a user's) either scale each sample's loss, or make
+        # samples that often drawn.
+        self.weights: torch.Tensor | None = None
+        self.p = None
+        if resample.enabled:
+            w = np.concatenate([frame_weights(resample, d) for ds in datasets for d in ds.demos])
+            if resample.mode == "loss":
+                self.weights = torch.from_numpy(w)
+            else:
+                self.p = w.astype(np.float64) / w.sum()
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def restore(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+    def attach(self, key: str, values: torch.Tensor, replaces: str | None = None) -> None:
+        if len(values) != len(self.dataset):
+            raise ConfigError(f"attach({key!r}): {len(values)} values for {len(self.dataset)} samples")
+        self.attached[key] = values
+        if replaces is not None:
+            self.keys = tuple(k for k in self.keys if k != replaces)
+
+    def next(self) -> dict[str, torch.Tensor]:
+        if self.p is None:
+            idx = self.rng.integers(0, len(self.dataset), self.batch_size)
+        else:
+            idx = self.rng.choice(len(self.dataset), self.batch_size, p=self.p)
+        items = [self.dataset[int(i)] for i in idx]
+        batch = {k: torch.stack([it[k] for it in items]) for k in self.keys}
+        rows = torch.from_numpy(np.asarray(idx))
+        for key, values in self.attached.items():
+            batch[key] = values[rows.to(values.device)]
+        batch["task"] = torch.from_numpy(self.task_of[idx])
+        if self.weights is not None:
+            batch["weight"] = self.weights[rows]
+        return batch
+
+
+def training_chunks(datasets: Sequence[DemoDataset], horizon: int, limit: int = 50_000) -> tuple[torch.Tensor, ...]:
+    """Every sample's action chunk (N, H, 14) and start qpos (N, 14), as the dataset pads them,
+    for fitting the normalisers; a fixed random subset of `limit` samples on large data."""
+    chunks, qpos = [], []
+    for ds in datasets:
+        for d in ds.demos:
+            n = len(d["actions"])
+            steps = np.minimum(np.arange(n)[:, None] + np.arange(horizon), n - 1)
+            chunks.append(d["actions"][steps])
+            qpos.append(d["obs/qpos"])
+    chunks, qpos = np.concatenate(chunks), np.concatenate(qpos)
+    if len(qpos) > limit:
+        keep = np.sort(np.random.default_rng(0).choice(len(qpos), limit, replace=False))
+        chunks, qpos = chunks[keep], qpos[keep]
+    return torch.from_numpy(chunks), torch.from_numpy(qpos)
