@@ -138,8 +138,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> None:
-    from stair_bench.harness.evaluate import evaluate, format_table
     from stair_bench.harness.data import default_workers
+    from stair_bench.harness.evaluate import evaluate, format_table
     from stair_bench.harness.train import train
 
     run = train(args.policy, args.data, args.tasks, args.profile, args.out, args.data_dir, args.device, args.seed)

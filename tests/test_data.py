@@ -221,7 +221,7 @@ def test_stats_json_and_plot(state_file, image_file, tmp_path, capsys):
 
 
 def test_resample_weights_follow_eq_2():
-    from stair_bench.data.dataset import critical_window, resample_weights
+    from stair_bench.data.resample import critical_window, resample_weights
 
     key = np.zeros(30, np.uint8)
     key[[5, 20]] = 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,12 +10,19 @@ import pytest
 import torch
 
 from stair_bench.cli import main
+from stair_bench.data.resample import ResampleConfig
 from stair_bench.demos.generate import MAX_ATTEMPTS, SEED_STRIDE, episode_seed
 from stair_bench.harness import train as train_mod
 from stair_bench.harness.config import PROFILES
+from stair_bench.harness.data import Batches
 from stair_bench.harness.evaluate import eval_seeds
 
 TASKS = ["stack_bowls"]
+
+
+def _batches(datasets, resample, batch_size, seed):
+    keys = ("images", "qpos", "actions", "action_mask")
+    return Batches(datasets, resample, batch_size, seed, keys, [0] * len(datasets))
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +38,8 @@ def test_interrupted_training_resumes_the_same_run(tmp_path, data_dir, monkeypat
     whole = train_mod.train("resample", "fluent", TASKS, "smoke", tmp_path / "a", data_dir, "cpu", progress=False)
     real_save = train_mod._save
 
-    def save_then_stop(path, model, opt, batches, step, config):
-        real_save(path, model, opt, batches, step, config)
+    def save_then_stop(path, model, opt, batches, step, config, *rest):
+        real_save(path, model, opt, batches, step, config, *rest)
         if step == 10:
             raise KeyboardInterrupt
 
@@ -95,25 +103,25 @@ def test_bad_run_arguments_fail_in_one_line(argv, message, tmp_path, capsys):
 def test_resample_by_sampling_draws_critical_frames_lambda_times_as_often(data_dir):
     from stair_bench.data.dataset import DemoDataset
     from stair_bench.harness.config import get_profile
-    from stair_bench.harness.train import _Batches, ensure_data
+    from stair_bench.harness.data import ensure_data
 
     (path,) = ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
     ds = DemoDataset(path, horizon=8, clip_offsets=(0,), key_window=10)
-    preset = {"model": "chunk", "resample": {"enabled": True, "lambda": 4.0, "mode": "sampling"}}
-    batches = _Batches([ds], preset, batch_size=4000, seed=0)
+    sampling = ResampleConfig(enabled=True, lambda_=4.0, mode="sampling")
+    batches = _batches([ds], sampling, batch_size=4000, seed=0)
     window = np.concatenate([d["key_weight"] for d in ds.demos]).astype(bool)
     idx = batches.rng.choice(len(ds), 200_000, p=batches.p)
     per_frame_inside = np.isin(idx, np.flatnonzero(window)).mean() / window.sum()
     per_frame_outside = np.isin(idx, np.flatnonzero(~window)).mean() / (~window).sum()
     assert per_frame_inside / per_frame_outside == pytest.approx(4.0, rel=0.1)
-    assert "weight" not in batches.next([0])  # sampling replaces the loss weights
+    assert "weight" not in batches.next()  # sampling replaces the loss weights
     # in loss mode each sample carries Eq. 2's weight of its frame
-    from stair_bench.data.dataset import resample_weights
+    from stair_bench.data.resample import resample_weights
 
     eq2 = np.concatenate([resample_weights(d["key_moment"], 10, 4.0) for d in ds.demos])
-    loss = _Batches([ds], {**preset, "resample": {**preset["resample"], "mode": "loss"}}, 512, seed=1)
+    loss = _batches([ds], dataclasses.replace(sampling, mode="loss"), 512, seed=1)
     state = loss.state()
-    weights = loss.next([0])["weight"]
+    weights = loss.next()["weight"]
     loss.restore(state)
     assert np.array_equal(weights.numpy(), eq2[loss.rng.integers(0, len(ds), 512)])
 
@@ -157,7 +165,7 @@ def test_eval_with_temporal_ensembling_records_its_execution(tmp_path, data_dir)
 
 def test_training_images_are_decoded_into_memory_only_when_they_fit(data_dir):
     from stair_bench.harness.config import get_profile
-    from stair_bench.harness.train import ensure_data, fits_in_memory
+    from stair_bench.harness.data import ensure_data, fits_in_memory
 
     files = ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
     assert fits_in_memory(files, 32)
@@ -220,26 +228,26 @@ def test_a_curation_method_is_a_weights_function_in_a_preset(data_dir):
     from stair_bench.data.dataset import DemoDataset
     from stair_bench.errors import ConfigError
     from stair_bench.harness.config import get_profile
-    from stair_bench.harness.train import _Batches, ensure_data
+    from stair_bench.harness.data import ensure_data
 
     (path,) = ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
     ds = DemoDataset(path, horizon=8, clip_offsets=(0,))
     phase = np.concatenate([d["phase"] for d in ds.demos])
-    rs = {"enabled": True, "weights": "tests.fixtures.curation:alignment_only"}
-    sampling = _Batches([ds], {"model": "chunk", "resample": {**rs, "mode": "sampling"}}, 256, seed=0)
+    rs = ResampleConfig(enabled=True, weights="tests.fixtures.curation:alignment_only")
+    sampling = _batches([ds], dataclasses.replace(rs, mode="sampling"), 256, seed=0)
     drawn = sampling.rng.choice(len(ds), 1000, p=sampling.p)
     assert (phase[drawn] == 1).all()  # only alignment frames are drawn
-    loss = _Batches([ds], {"model": "chunk", "resample": {**rs, "mode": "loss"}}, 64, seed=0)
+    loss = _batches([ds], rs, 64, seed=0)
     state = loss.state()
-    batch = loss.next([0])
+    batch = loss.next()
     loss.restore(state)
     idx = loss.rng.integers(0, len(ds), 64)
     assert torch.equal(batch["weight"], torch.from_numpy((phase[idx] == 1).astype(np.float32)))
-    bad = {"enabled": True, "weights": "tests.fixtures.curation:wrong_length"}
+    bad = ResampleConfig(enabled=True, weights="tests.fixtures.curation:wrong_length")
     with pytest.raises(ConfigError, match=r"must return \d+ finite, non-negative weights"):
-        _Batches([ds], {"model": "chunk", "resample": bad}, 8, seed=0)
+        _batches([ds], bad, 8, seed=0)
     with pytest.raises(ConfigError, match="cannot load it"):
-        _Batches([ds], {"model": "chunk", "resample": {"enabled": True, "weights": "nope:f"}}, 8, seed=0)
+        _batches([ds], ResampleConfig(enabled=True, weights="nope:f"), 8, seed=0)
 
 
 def test_damaged_or_foreign_checkpoints_fail_in_one_line(tmp_path, capsys):
@@ -265,8 +273,8 @@ def test_a_checkpoint_of_another_model_version_fails_in_one_line(tmp_path, data_
 
 def test_report_finds_the_data_of_runs_that_did_not_record_it(tmp_path, data_dir):
     from stair_bench.harness.config import get_profile
+    from stair_bench.harness.data import ensure_data
     from stair_bench.harness.report import report
-    from stair_bench.harness.train import ensure_data
 
     ensure_data(TASKS, "fluent", get_profile("smoke"), data_dir / "smoke")
     trial = {"task": "stack_bowls", "level": "easy", "seed": 10**9, "success": True, "steps": 9}
@@ -287,7 +295,8 @@ def test_probe_measures_chunk_error_and_whether_stair_uses_its_condition(tmp_pat
     row = res["tasks"]["stack_bowls"]
     assert row["frames"] == 4 and row["alignment_frames"] == 2  # half from the alignment phase
     assert -1 <= row["match"] <= 1 and -1 <= row["spread"] <= 1
-    errors = ("hold", "hold_alignment", "policy", "policy_alignment", "policy_transport", "with_true", "with_shuffled")
+    errors = ("hold", "hold_alignment", "policy", "policy_alignment", "policy_transport", "true_error")
+    errors += ("shuffled_error",)
     assert all(np.isfinite(row[k]) and row[k] > 0 for k in errors)
     # all frames' error is the frame-weighted mean of the two phases' (equal step counts unless a chunk runs off)
     assert min(row["policy_alignment"], row["policy_transport"]) <= row["policy"]

@@ -220,17 +220,18 @@ def test_learning_rate_warms_up_then_decays_to_a_tenth():
 def test_every_builtin_policy_builds_and_steps_at_the_profile_size(profile):
     """The profiles' model sizes are consistent (heads, groups, image size, VAE): a loss and a
     chunk on a batch of 2 at the profile's image size, as a GPU run would start."""
-    from stair_bench.harness.config import get_profile, load_preset, model_config
-    from stair_bench.harness.train import build_policy
+    from stair_bench.harness.config import get_profile
+    from stair_bench.policy.base import ModelConfig
+    from stair_bench.policy.registry import load_preset
 
     prof = get_profile(profile)
-    cfg = model_config(prof, n_tasks=6)
+    cfg = ModelConfig(n_tasks=6, **prof.model)
     size = prof.image_size
     batch = {**_batch(2, cfg.horizon), "images": torch.randint(0, 255, (2, 3, size, size, 3), dtype=torch.uint8)}
     batch["clip"] = torch.randint(0, 255, (2, 5, 3, size, size, 3), dtype=torch.uint8)
     for name in ("baseline", "stair", "bc"):
         torch.manual_seed(0)
-        policy = build_policy(load_preset(name), cfg)
+        policy = load_preset(name).build(cfg)
         loss = policy.loss(batch)
         loss.backward()
         assert torch.isfinite(loss)

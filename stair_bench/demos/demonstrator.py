@@ -114,9 +114,18 @@ def execute(servo: TcpServo, seg: Segment) -> None:
         servo.hold(pause)
 
 
-def record(task: str, style: Style, seed: int, images: bool = True, image_size: int = 128) -> Demo:
+def record(
+    task: str,
+    style: Style,
+    seed: int,
+    images: bool = True,
+    image_size: int = 128,
+    trace: list[tuple[int, str, tuple[str, ...]]] | None = None,
+) -> Demo:
     """One demonstration of `task` in `style` from env seed `seed` (the style's own choices
-    are drawn from the same seed, so a demo is a function of (task, style, seed))."""
+    are drawn from the same seed, so a demo is a function of (task, style, seed)). With
+    `trace`, each executed segment appends (its first frame, its name, the arms it commands):
+    which part of the plan a frame belongs to, for tests and tools."""
     env = demo_env(task, images, image_size)
     obs, _ = env.reset(seed=seed)
     rec = _Recorder(env, max_demo_steps(env))
@@ -127,6 +136,8 @@ def record(task: str, style: Style, seed: int, images: bool = True, image_size: 
     try:
         for seg in env.task.plan(env.data):
             for styled in episode.apply(seg):
+                if trace is not None:
+                    trace.append((len(rec.actions), styled.name, tuple(sorted({*styled.targets, *styled.gripper}))))
                 execute(servo, styled)
         servo.hold(round(SETTLE_AFTER_PLAN * HZ))
     except _EpisodeOver:

@@ -5,8 +5,8 @@ this measures the open-loop chunk error (mean |a - a*| in radians over the valid
 chunk) beside the error of holding the current joint positions, on all frames and on those of
 the alignment and the transport phase. For a STAIR run it also measures, per task:
 
-- what the policy's own `diagnose` hook reports (STAIR: whether its expert uses its condition,
-  `StairPolicy.diagnose`); keys ending in `_error` are chunk errors like the others.
+- what the policy's own `diagnose` hook reports (STAIR's: whether its expert uses its
+  condition); keys ending in `_error` are chunk errors like the others.
 
 Frames are drawn without replacement with a fixed seed, so two probes of a run agree. With
 held-out demos (new scenes, `generate --seed 500`) the same numbers measure generalisation.

@@ -61,6 +61,8 @@ def train(
     write_config(run, spec)
     config = spec.to_json()
     opt = torch.optim.AdamW(model.parameters(), lr=prof.lr, weight_decay=1e-4)
+    # the policy's training randomness, checkpointed: resume is bit-exact on any device
+    model.noise = torch.Generator(device=dev).manual_seed(seed)
     step = 0
     ckpt = run / "checkpoint.pt"
     fresh = not ckpt.exists()
@@ -69,7 +71,8 @@ def train(
         restore_model(model, state, ckpt)
         opt.load_state_dict(state["optimizer"])
         batches.restore(state["batches"])
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())
+        model.noise.set_state(state["noise"].cpu())  # RNG states are CPU tensors on any device
         step = state["step"]
     logged = model.prepare(batches, prof.budget, fresh)
     if logged:
@@ -109,6 +112,7 @@ def _save(path: Path, model, opt, batches, step: int, config: dict) -> None:
             "optimizer": opt.state_dict(),
             "batches": batches.state(),
             "torch_rng": torch.get_rng_state(),
+            "noise": model.noise.get_state(),
             "step": step,
             "config": config,
         },

@@ -77,18 +77,26 @@ class ActionExpert(nn.Module):
 class FlowMatching:
     """Training loss and sampler of a velocity-field model (see the module docstring)."""
 
-    def __init__(self, beta: tuple[float, float] = (1.5, 1.0), steps: int = 10) -> None:
-        self.beta = torch.distributions.Beta(*beta)
+    def __init__(self, time_alpha: float = 1.5, steps: int = 10) -> None:
+        self.time_alpha = time_alpha
         self.steps = steps
 
     def loss(
-        self, model: ActionExpert, actions: torch.Tensor, context: torch.Tensor, mask: torch.Tensor | None = None
+        self,
+        model: ActionExpert,
+        actions: torch.Tensor,
+        context: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """Per-sample flow-matching loss (B,): mean squared velocity error over the valid steps."""
+        """Per-sample flow-matching loss (B,): mean squared velocity error over the valid steps.
+        Times and noise come from `generator` (the run's checkpointed one; None: torch's global)."""
         b = actions.shape[0]
-        # Beta(1.5, 1) draws s near 1; 1 - s puts more training near the noisy end.
-        s = (1.0 - self.beta.sample((b,))).to(actions.device).clamp(1e-3, 1.0)
-        noise = torch.randn_like(actions)
+        # s ~ Beta(alpha, 1) by its inverse CDF, u^(1/alpha): near 1 for alpha 1.5; 1 - s puts
+        # more training near the noisy end. Drawn from `generator`, which torch's Beta cannot.
+        u = torch.rand(b, generator=generator, device=actions.device)
+        s = (1.0 - u.pow(1.0 / self.time_alpha)).clamp(1e-3, 1.0)
+        noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
         x = (1 - s)[:, None, None] * noise + s[:, None, None] * actions
         err = (model(x, s, context) - (actions - noise)).pow(2).mean(dim=-1)  # (B, H)
         if mask is None:

@@ -105,7 +105,7 @@ class ChunkPolicy(Policy):
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         actions = self.action_norm.encode(batch["actions"], batch["qpos"])
-        per_sample = self.flow.loss(self.expert, actions, self.context(batch), batch.get("action_mask"))
+        per_sample = self.flow.loss(self.expert, actions, self.context(batch), batch.get("action_mask"), self.noise)
         return weighted_mean(per_sample, batch.get("weight"))
 
     @torch.no_grad()

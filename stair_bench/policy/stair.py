@@ -97,11 +97,11 @@ class VideoEncoder(nn.Module):
     def encode(self, clip: torch.Tensor) -> torch.Tensor:
         return self.vae.encode(self.to_video(clip)).latent_dist.mean
 
-    def reconstruction_loss(self, clip: torch.Tensor) -> torch.Tensor:
+    def reconstruction_loss(self, clip: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Pre-training on demo clips: reconstruction + a small KL term."""
         video = self.to_video(clip)
         dist = self.vae.encode(video).latent_dist
-        rec = self.vae.decode(dist.sample()).sample
+        rec = self.vae.decode(dist.sample(generator)).sample
         return F.mse_loss(rec, video) + 1e-6 * dist.kl().mean()
 
     def freeze(self) -> None:
@@ -181,7 +181,7 @@ class StairPolicy(Policy):
         losses = []
         for _ in tqdm(range(steps), desc="pre-train video VAE", disable=None):
             clip = data.next()["clip"][:batch, :, 0].to(device)
-            loss = vae.reconstruction_loss(clip)
+            loss = vae.reconstruction_loss(clip, self.noise)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -237,14 +237,14 @@ class StairPolicy(Policy):
         mask = batch.get("action_mask")
         if self.stage == 1:
             cond = self.expert_condition(self.dynamic_condition(batch))
-            per_sample = self.flow.loss(self.expert, actions, torch.cat([tokens, cond], 1), mask)
+            per_sample = self.flow.loss(self.expert, actions, torch.cat([tokens, cond], 1), mask, self.noise)
             return weighted_mean(per_sample, batch.get("weight"))
         with torch.no_grad():
             target = self.dynamic_condition(batch)
         predicted = self.query(tokens)
         dyn = (1 - F.cosine_similarity(predicted, target, dim=-1)).mean()
         context = torch.cat([tokens, self.expert_condition(target)], 1)
-        per_sample = self.flow.loss(self.expert, actions, context, mask)
+        per_sample = self.flow.loss(self.expert, actions, context, mask, self.noise)
         return weighted_mean(per_sample, batch.get("weight")) + self.lambda_dyn * dyn
 
     @torch.no_grad()

@@ -63,6 +63,13 @@ class Task(abc.ABC):
     #: The task's free-moving objects (bodies with a free joint): `bind` resolves them, and
     #: `object_poses` reports them in this order.
     objects: ClassVar[tuple[str, ...]] = ()
+    #: The key conditions the scripted plan makes true, in the order it intends (ties allowed);
+    #: a test holds every task's demos to it. Conditions left out may or may not turn true
+    #: (a clean insertion need not touch its target).
+    key_order: ClassVar[tuple[str, ...]] = ()
+    #: Key conditions that say an arm holds something -> that arm: each must first turn true
+    #: while that arm's `grasp` segment runs.
+    grasp_keys: ClassVar[dict[str, str]] = {}
 
     def __init__(self) -> None:
         self.model: mujoco.MjModel | None = None

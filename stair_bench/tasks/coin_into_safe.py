@@ -78,6 +78,8 @@ class CoinIntoSafe(Task):
     }
     constructed_states = ("solved", "on_lid", "beside")
     objects = ("coin", "safe", "coin_stand")
+    key_order = ("grasped", "entered", "through", "inside")
+    grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
 
     def build(self, spec: mujoco.MjSpec) -> None:
         coin = spec.worldbody.add_body(name="coin")

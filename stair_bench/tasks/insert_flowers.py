@@ -69,6 +69,8 @@ class InsertFlowers(Task):
     }
     constructed_states = ("solved", "lying_beside", "in_holder")
     objects = ("flower", "vase", "holder")
+    key_order = ("grasped", "entered", "inserted")
+    grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
 
     def build(self, spec: mujoco.MjSpec) -> None:
         flower = spec.worldbody.add_body(name="flower")

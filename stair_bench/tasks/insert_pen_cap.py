@@ -70,6 +70,8 @@ class InsertPenCap(Task):
     }
     constructed_states = ("solved", "cap_beside", "cap_lying")
     objects = ("pen", "cap", "pen_cup")
+    key_order = ("pen_grasped", "cap_grasped", "entered", "capped")
+    grasp_keys: ClassVar[dict[str, str]] = {"pen_grasped": "left", "cap_grasped": "right"}
 
     def build(self, spec: mujoco.MjSpec) -> None:
         pen = spec.worldbody.add_body(name="pen")

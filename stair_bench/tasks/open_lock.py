@@ -99,6 +99,9 @@ class OpenLock(Task):
     }
     constructed_states = ("solved", "key_in_not_turned", "key_on_lock")
     objects = ("lock", "key", "key_stand")
+    # `turned` (80 degrees) is left out: the cam frees the shackle, and the episode ends, before it
+    key_order = ("lock_held", "key_grasped", "contact", "inserted", "open")
+    grasp_keys: ClassVar[dict[str, str]] = {"lock_held": "left", "key_grasped": "right"}
 
     def build(self, spec: mujoco.MjSpec) -> None:
         self._build_lock(spec)

@@ -83,6 +83,8 @@ class StackBowls(Task):
     }
     constructed_states = ("solved", "beside", "inverted")
     objects = ("large_bowl", "small_bowl")
+    key_order = ("grasped", "placed")
+    grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
 
     def build(self, spec: mujoco.MjSpec) -> None:
         _add_bowl(spec, "large_bowl", LARGE, (0.25, 0.45, 0.65, 1.0), CERAMIC)

@@ -106,6 +106,8 @@ class StackLego(Task):
     }
     constructed_states = ("solved", "on_studs", "beside")
     objects = ("lego_base", "lego_brick")
+    key_order = ("grasped", "seated")
+    grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
 
     def build(self, spec: mujoco.MjSpec) -> None:
         red, grey, blue = (0.85, 0.12, 0.1, 1.0), (0.7, 0.7, 0.72, 1.0), (0.1, 0.35, 0.8, 1.0)
