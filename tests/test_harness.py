@@ -313,3 +313,74 @@ def test_probe_measures_chunk_error_and_whether_stair_uses_its_condition(tmp_pat
     assert main(["probe", str(run), "--frames", "3"]) == 0
     out = capsys.readouterr().out
     assert "shuffled" in out and "stack_bowls" in out
+
+
+def test_a_data_file_made_at_another_image_size_is_never_trained_on(tmp_path, data_dir, monkeypatch, capsys):
+    from stair_bench.harness.data import ensure_data
+
+    smoke = PROFILES["smoke"]
+    ensure_data(TASKS, "fluent", smoke, data_dir / "smoke")  # made at 32 px
+    capsys.readouterr()
+    monkeypatch.setitem(PROFILES, "smoke", dataclasses.replace(smoke, image_size=48))
+    argv = ["train", "--policy", "bc", "--tasks", *TASKS, "--out", str(tmp_path), "--data-dir", str(data_dir)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0
+    assert "fluent.h5 was generated with config.image_size = 32 (wanted: 48); delete it to regenerate it" in err
+    assert not list(tmp_path.glob("*/checkpoint.pt"))
+
+
+def test_eval_and_probe_read_the_run_not_todays_tables(tmp_path, data_dir, monkeypatch):
+    from stair_bench.harness import run as run_mod
+    from stair_bench.harness.evaluate import evaluate
+    from stair_bench.harness.probe import probe
+
+    run = train_mod.train("baseline", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    config = json.loads((run / "config.json").read_text())
+    assert config["profile"] == dataclasses.asdict(PROFILES["smoke"])
+    assert config["task_index"]["stack_bowls"] == 0 and len(config["task_index"]) == 6
+    assert config["policy"]["resample"] == {
+        "enabled": False,
+        "radius": 10,
+        "lambda": 4.0,
+        "mode": "loss",
+        "weights": "",
+    }
+    (f,) = config["data_files"]
+    assert (f["task"], f["style"], f["episodes"], f["config"]["image_size"]) == ("stack_bowls", "fluent", 1, 32)
+    before = json.loads(evaluate(run, trials=1, device="cpu", progress=False).read_text())
+    probed = probe(run, frames=4)
+    # today's tables change under the run: another image size and horizon, another task order
+    monkeypatch.setitem(PROFILES, "smoke", dataclasses.replace(PROFILES["smoke"], image_size=16, max_steps=3))
+    monkeypatch.setattr(run_mod, "task_index", lambda: {"stack_bowls": 5})
+    after = json.loads(evaluate(run, trials=1, device="cpu", progress=False).read_text())
+    assert after["trials"] == before["trials"] and after["config_hash"] == before["config_hash"]
+    assert probe(run, frames=4) == probed
+
+
+def test_training_noise_comes_from_the_runs_generator_and_is_checkpointed(tmp_path, data_dir):
+    from stair_bench.policy.base import ModelConfig
+    from stair_bench.policy.registry import load_preset
+
+    cfg = ModelConfig(n_tasks=6, **PROFILES["smoke"].model)
+    torch.manual_seed(0)
+    policy = load_preset("baseline").build(cfg)
+    b = 3
+    batch = {
+        "images": torch.randint(0, 255, (b, 3, 32, 32, 3), dtype=torch.uint8),
+        "qpos": torch.randn(b, 14),
+        "actions": torch.randn(b, cfg.horizon, 14),
+        "action_mask": torch.ones(b, cfg.horizon, dtype=torch.bool),
+        "task": torch.zeros(b, dtype=torch.long),
+    }
+    losses = []
+    for junk in (1, 2):
+        torch.manual_seed(junk)  # the global generator in another state each time
+        policy.noise = torch.Generator().manual_seed(5)
+        losses.append(policy.loss(batch).item())
+    assert losses[0] == losses[1]
+    policy.noise = torch.Generator().manual_seed(6)
+    assert policy.loss(batch).item() != losses[0]  # ...and it is what the noise comes from
+    run = train_mod.train("baseline", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert isinstance(state["noise"], torch.Tensor) and state["noise"].dtype == torch.uint8

@@ -8,6 +8,8 @@ and held to the task's declared `key_order` and `grasp_keys`.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -38,7 +40,7 @@ def violations(task: str, style: str, seed: int = SEED) -> list[str]:
         else:
             first[name] = int(on[0])
     seen = [n for n in cls.key_order if n in first]
-    for a, b in zip(seen, seen[1:], strict=False):
+    for a, b in itertools.pairwise(seen):
         if first[b] < first[a]:
             out.append(f"{b} turns true at frame {first[b]}, before {a} (frame {first[a]})")
     starts = [s for s, _, _ in trace]
