@@ -171,7 +171,7 @@ def bench_policies(
     prof = get_profile(profile)
     results: dict[str, object] = {"policy_profile": profile, "torch_threads": torch.get_num_threads()}
     with tempfile.TemporaryDirectory() as out:
-        path = generate(task, "fluent", 1, out=out, image_size=prof.image_size, progress=False)
+        path = generate(task, "fluent", 1, out=out, image_size=prof.image_size, progress=False, cameras=prof.cameras)
         for name in policies:
             files = describe_files([path], 1)
             spec = RunSpec(load_preset(name), "fluent", (task,), prof, task_index(), 0, tuple(files))
@@ -190,7 +190,7 @@ def bench_policies(
             results[f"{name}_train_samples_per_s"] = steps * prof.batch_size / elapsed
             model.eval()
             obs = batches.next()
-            one = {"images": obs["images"][:1], "qpos": obs["qpos"][:1], "task": obs["task"][:1]}
+            one = {k: obs[k][:1] for k in (model.batch_keys[0], "qpos", "task")}  # the observation alone
             model.act(one)
             results[f"{name}_infer_ms_per_chunk"] = 1000 / _rate(lambda m=model, o=one: m.act(o), 1.0, warmup=1)
             short = dataclasses.replace(prof, max_steps=rollout_steps)

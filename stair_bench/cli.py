@@ -90,6 +90,7 @@ def cmd_generate(args: argparse.Namespace) -> None:
             workers=args.workers,
             image_size=args.image_size,
             images=not args.no_images,
+            **({"cameras": tuple(c.strip() for c in args.cameras.split(","))} if args.cameras else {}),
         )
         print(f"wrote {path}")
 
@@ -144,7 +145,7 @@ def cmd_run(args: argparse.Namespace) -> None:
 
     run = train(args.policy, args.data, args.tasks, args.profile, args.out, args.data_dir, args.device, args.seed)
     # one rollout per core (each with one torch thread); the trials do not depend on it
-    path = evaluate(run, None, args.device, workers=1 if args.profile == "smoke" else default_workers())
+    path = evaluate(run, None, args.device, workers=1 if args.profile.startswith("smoke") else default_workers())
     print(format_table(json.loads(path.read_text())))
     print(f"wrote {path}")
 
@@ -166,7 +167,7 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", required=True, help="a preset in policies/ (baseline, resample, bc)")
     p.add_argument("--data", default="fluent", help="fluent or deliberate demonstrations")
     p.add_argument("--tasks", nargs="+", help="task names (default: the six paper tasks)")
-    p.add_argument("--profile", default="smoke", help="smoke, cpu or paper")
+    p.add_argument("--profile", default="smoke", help="smoke, smoke-state, cpu, state or paper")
     p.add_argument("--out", default="runs", help="runs folder")
     p.add_argument("--data-dir", default="data", help="demo files go to DATA_DIR/<profile>/")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
@@ -226,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="processes (the result does not depend on it)")
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--no-images", action="store_true", help="record states only (fast)")
+    p.add_argument("--cameras", help="comma-separated cameras to record (default: all; e.g. primary)")
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("train", help="train one multi-task policy on a data condition")

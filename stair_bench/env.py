@@ -4,7 +4,13 @@ Action: 14-D absolute joint-position targets, (6 joints + gripper) for the left 
 right, in the actuators' units (joint angles [rad]; gripper = one finger's slide [m],
 0 = closed, 0.035 = fully open), as the real PiPER and ALOHA-style datasets record them.
 Observation: `qpos` (the same 14 coordinates, measured), `gripper_width` (2, [m]) and, with
-obs_mode="rgb", one uint8 image per camera under `<camera>_image`.
+obs_mode="rgb", one uint8 image per camera under `<camera>_image`; with obs_mode="state", the
+task's privileged state under `state` (float32, fixed size per task): slots of 9 numbers, a
+world position [m] and the first two columns of the rotation matrix (the continuous 6-D
+rotation of Zhou et al. 2019), in the order of `state_layout`: the left and the right TCP, each
+of the task's objects (`Task.objects`), the target pose of the held object
+(`Task.target_pose`) and, where the task has them, its scalars (`Task.scalar_names`, zero-padded
+to 9). obs_mode="rgb+state" gives both (what demo recording uses).
 `info` carries `is_success` every step plus privileged state for tools: the task's
 sub-conditions, TCP positions and object poses.
 """
@@ -24,7 +30,9 @@ from stair_bench.rendering import CameraRig
 from stair_bench.robot import ARM_SIDES, CAMERAS, CONTROL_HZ, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
 from stair_bench.tasks import Task, get_task
 
-ObsMode = Literal["rgb", "state"]
+ObsMode = Literal["rgb", "state", "rgb+state"]
+OBS_MODES = ("rgb", "state", "rgb+state")
+STATE_SLOT = 9  # position (3) + a rotation's first two columns (6)
 NO_DISPLAY = (
     "no display found (DISPLAY is unset): the interactive viewer needs a desktop session. "
     "Use render_mode='rgb_array' or `stair-bench video` to record a clip instead."
@@ -64,7 +72,8 @@ class StairBenchEnv(gym.Env):
         """
         Args:
             task: a registered task name ("lift_block", "InsertPenCap", ...) or Task class.
-            obs_mode: "rgb" for camera images plus proprioception, "state" for no images.
+            obs_mode: "rgb" for camera images plus proprioception, "state" for proprioception plus
+                the task's privileged state (no images), "rgb+state" for both.
             image_size: policy image size in pixels, an int (square) or (height, width).
             cameras: which of the platform's cameras to observe.
             render_mode: "rgb_array" (primary camera frames for videos) or "human" (viewer).
@@ -73,8 +82,8 @@ class StairBenchEnv(gym.Env):
             terminate_on_success: end the episode at the first successful step.
         """
         task_cls = get_task(task) if isinstance(task, str) else task
-        if obs_mode not in ("rgb", "state"):
-            raise ConfigError(f"obs_mode must be 'rgb' or 'state', got {obs_mode!r}")
+        if obs_mode not in OBS_MODES:
+            raise ConfigError(f"obs_mode must be one of {list(OBS_MODES)}, got {obs_mode!r}")
         if render_mode == "human" and not has_display():
             raise DisplayError(NO_DISPLAY)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -112,9 +121,13 @@ class StairBenchEnv(gym.Env):
             "qpos": gym.spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32),
             "gripper_width": gym.spaces.Box(-np.inf, np.inf, (2,), np.float32),
         }
-        if obs_mode == "rgb":
+        self.images = obs_mode in ("rgb", "rgb+state")
+        self.privileged = obs_mode in ("state", "rgb+state")
+        if self.images:
             for cam in self.cameras:
                 obs_spaces[f"{cam}_image"] = gym.spaces.Box(0, 255, (*self.image_hw, 3), np.uint8)
+        if self.privileged:
+            obs_spaces["state"] = gym.spaces.Box(-np.inf, np.inf, (STATE_SLOT * len(self.state_layout),), np.float32)
         self.observation_space = gym.spaces.Dict(obs_spaces)
         self._rig: CameraRig | None = None
         self._render_rig: CameraRig | None = None
@@ -184,12 +197,33 @@ class StairBenchEnv(gym.Env):
             self._rig = CameraRig(self.model, *self.image_hw, shadows=False)
         return self._rig.render(self.data, camera, segmentation)
 
+    @property
+    def state_layout(self) -> tuple[str, ...]:
+        """The slots of the `state` observation, in order (each STATE_SLOT numbers)."""
+        task = self.task
+        return ("left_tcp", "right_tcp", *task.objects, "target", *(("scalars",) if task.scalar_names else ()))
+
+    def privileged_state(self) -> np.ndarray:
+        """The `state` observation of the current simulator state (see the module docstring)."""
+        data = self.data
+        slots = [pose_slot(data.site_xmat[s].reshape(3, 3), data.site_xpos[s]) for s in self._tcp_sites]
+        slots += [pose_slot(data.xmat[b].reshape(3, 3), data.xpos[b]) for b in self.task.body_id.values()]
+        target = self.task.target_pose(data)
+        slots.append(pose_slot(target[:3, :3], target[:3, 3]))
+        if self.task.scalar_names:
+            scalars = np.zeros(STATE_SLOT)
+            scalars[: len(self.task.scalar_names)] = self.task.state_scalars(data)
+            slots.append(scalars)
+        return np.concatenate(slots).astype(np.float32)
+
     def _observation(self) -> dict[str, np.ndarray]:
         qpos = self.data.qpos[self.robot.qpos_adr].astype(np.float32)
         obs = {"qpos": qpos, "gripper_width": 2.0 * qpos[GRIPPER_INDEX]}
-        if self.obs_mode == "rgb":
+        if self.images:
             for cam in self.cameras:
                 obs[f"{cam}_image"] = self.render_camera(cam)
+        if self.privileged:
+            obs["state"] = self.privileged_state()
         return obs
 
     def _info(self, evaluation) -> dict[str, Any]:
@@ -199,6 +233,12 @@ class StairBenchEnv(gym.Env):
             "tcp_pos": self.data.site_xpos[self._tcp_sites].copy(),
             "object_poses": self.task.object_poses(self.data),
         }
+
+
+def pose_slot(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """A pose as 9 numbers: position, then the rotation's first two columns (continuous, unlike
+    quaternions or Euler angles, so a network can regress and compare them)."""
+    return np.concatenate([pos, rot[:, 0], rot[:, 1]])
 
 
 def launch_viewer(model: mujoco.MjModel, data: mujoco.MjData):

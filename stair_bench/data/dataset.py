@@ -1,6 +1,7 @@
 """A torch Dataset over demo files: what the policies train on.
 
-Sample t of a demo gives the observation at t, the action chunk t..t+H-1 (padded with the
+Sample t of a demo gives the observation at t (images, proprioception and, in files that have
+it, the privileged `state`), the action chunk t..t+H-1 (padded with the
 demo's last action, with a mask), the video clip at t + offsets (clamped to the demo), and
 the frame's phase and key-moment weight (1 inside paper Eq. 2's critical window of radius
 `key_window` frames around the key moments, else 0; Eq. 2's w_t = 1 + (lambda - 1) * it).
@@ -36,7 +37,11 @@ class DemoDataset(torch.utils.data.Dataset):
         key_window: int = ResampleConfig.radius,
         in_memory: bool = False,
         episodes: int | None = None,
+        state_slots: int | None = None,
     ) -> None:
+        """`cameras`: the image streams items carry (None: all the file has; []: none, the
+        state track); `episodes`: the first so many demos of each file (None: all);
+        `state_slots`: zero-pad `state` to so many slots of 9 (one size across tasks)."""
         paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
         if horizon < 1:
             raise ConfigError(f"horizon must be >= 1, got {horizon}")
@@ -61,6 +66,15 @@ class DemoDataset(torch.utils.data.Dataset):
                 for di in range(len(f) if episodes is None else min(episodes, len(f))):
                     d = f.demo(di, images=False)
                     keep = {k: d[k] for k in ("actions", "phase", "key_moment", "obs/qpos", "obs/gripper_width")}
+                    if "obs/state" in d:  # the privileged state (state track), in every newer file
+                        state = d["obs/state"]
+                        if state_slots is not None:
+                            if state.shape[1] > 9 * state_slots:
+                                raise ConfigError(
+                                    f"{path}: states of {state.shape[1]} numbers exceed {state_slots} slots"
+                                )
+                            state = np.pad(state, ((0, 0), (0, 9 * state_slots - state.shape[1])))
+                        keep["obs/state"] = state
                     keep["key_weight"] = critical_window(d["key_moment"], key_window).astype(np.float32)
                     if in_memory:
                         keep.update({f"obs/{c}": f.array(di, f"obs/{c}") for c in cams})
@@ -93,15 +107,7 @@ class DemoDataset(torch.utils.data.Dataset):
         n = len(d["actions"])
         steps = np.arange(t, t + self.horizon)
         chunk = d["actions"][np.minimum(steps, n - 1)]
-        clip_t = np.clip(t + self.clip_offsets, 0, n - 1)
-        frames = np.unique(np.append(clip_t, t))
-        views = {cam: self._image(demo, cam, frames) for cam in self.cameras}
-        at = {int(f): i for i, f in enumerate(frames)}
-        image = np.stack([views[c][at[t]] for c in self.cameras])  # (cams, H, W, 3)
-        clip = np.stack([[views[c][at[int(f)]] for c in self.cameras] for f in clip_t])  # (offsets, cams, H, W, 3)
-        return {
-            "images": torch.from_numpy(image),
-            "clip": torch.from_numpy(clip),
+        item = {
             "qpos": torch.from_numpy(d["obs/qpos"][t]),
             "gripper_width": torch.from_numpy(d["obs/gripper_width"][t]),
             "actions": torch.from_numpy(chunk),
@@ -109,6 +115,17 @@ class DemoDataset(torch.utils.data.Dataset):
             "phase": torch.tensor(int(d["phase"][t])),
             "key_weight": torch.tensor(float(d["key_weight"][t])),
         }
+        if "obs/state" in d:
+            item["state"] = torch.from_numpy(d["obs/state"][t])
+        if self.cameras:  # cameras=[]: no images at all (the state track without video)
+            clip_t = np.clip(t + self.clip_offsets, 0, n - 1)
+            frames = np.unique(np.append(clip_t, t))
+            views = {cam: self._image(demo, cam, frames) for cam in self.cameras}
+            at = {int(f): i for i, f in enumerate(frames)}
+            item["images"] = torch.from_numpy(np.stack([views[c][at[t]] for c in self.cameras]))  # (cams, H, W, 3)
+            clip = [[views[c][at[int(f)]] for c in self.cameras] for f in clip_t]
+            item["clip"] = torch.from_numpy(np.stack(clip))  # (offsets, cams, H, W, 3)
+        return item
 
 
 def read_frame(ds, t: int) -> np.ndarray:

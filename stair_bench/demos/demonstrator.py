@@ -20,7 +20,7 @@ from stair_bench.demos.ik import DualArmIK
 from stair_bench.demos.servo import TcpServo
 from stair_bench.demos.styles import Style
 from stair_bench.env import StairBenchEnv
-from stair_bench.robot import ARM_SIDES
+from stair_bench.robot import ARM_SIDES, CAMERAS
 from stair_bench.tasks.plan import HZ, Segment, travel
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step integrates: exact replay
@@ -52,9 +52,10 @@ class Demo:
 
 
 @functools.cache
-def demo_env(task: str, images: bool, image_size: int) -> StairBenchEnv:
+def demo_env(task: str, images: bool, image_size: int, cameras: tuple[str, ...] = CAMERAS) -> StairBenchEnv:
     """One env per (task, observation kind) per process: building one costs ~0.5 s."""
-    return StairBenchEnv(task, obs_mode="rgb" if images else "state", image_size=image_size)
+    # every demo records the privileged state (the state track's observation) beside its images
+    return StairBenchEnv(task, obs_mode="rgb+state" if images else "state", image_size=image_size, cameras=cameras)
 
 
 @functools.cache
@@ -121,12 +122,13 @@ def record(
     images: bool = True,
     image_size: int = 128,
     trace: list[tuple[int, str, tuple[str, ...]]] | None = None,
+    cameras: tuple[str, ...] = CAMERAS,
 ) -> Demo:
     """One demonstration of `task` in `style` from env seed `seed` (the style's own choices
     are drawn from the same seed, so a demo is a function of (task, style, seed)). With
     `trace`, each executed segment appends (its first frame, its name, the arms it commands):
     which part of the plan a frame belongs to, for tests and tools."""
-    env = demo_env(task, images, image_size)
+    env = demo_env(task, images, image_size, tuple(cameras))
     obs, _ = env.reset(seed=seed)
     rec = _Recorder(env, max_demo_steps(env))
     rec.frame(obs)

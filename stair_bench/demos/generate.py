@@ -22,6 +22,7 @@ import numpy as np
 from stair_bench.data.store import DemoWriter
 from stair_bench.demos.demonstrator import Demo, record
 from stair_bench.demos.styles import get_style
+from stair_bench.robot import CAMERAS
 
 SEED_STRIDE = 1_000_000
 MAX_ATTEMPTS = 4
@@ -31,12 +32,14 @@ def episode_seed(seed: int, index: int, attempt: int) -> int:
     return seed + index + attempt * SEED_STRIDE
 
 
-def make_demo(task: str, style: str, seed: int, index: int, images: bool, image_size: int):
+def make_demo(
+    task: str, style: str, seed: int, index: int, images: bool, image_size: int, cameras: tuple[str, ...] = CAMERAS
+):
     """Slot `index`: (demo or None, attempts used, failed seeds)."""
     failed: list[int] = []
     for attempt in range(MAX_ATTEMPTS):
         s = episode_seed(seed, index, attempt)
-        demo = record(task, get_style(style), s, images=images, image_size=image_size)
+        demo = record(task, get_style(style), s, images=images, image_size=image_size, cameras=cameras)
         if demo.success:
             demo.attempt, demo.index = attempt, index
             return demo, attempt + 1, failed
@@ -67,10 +70,18 @@ def output_path(out: str | Path, task: str, style: str) -> Path:
     return Path(out) / task / f"{style}.h5"
 
 
-def generator_header(task: str, style: str, seed: int = 0, images: bool = True, image_size: int = 128) -> dict:
+def generator_header(
+    task: str,
+    style: str,
+    seed: int = 0,
+    images: bool = True,
+    image_size: int = 128,
+    cameras: tuple[str, ...] = CAMERAS,
+) -> dict:
     """The attributes a demo file records of the generator that wrote it: a file is resumed,
-    or reused for training, only where they match."""
-    return {
+    or reused for training, only where they match. `cameras` is recorded only where it is not
+    all of them (files of every camera keep the header they always had)."""
+    header = {
         "task": task,
         "style": style,
         "config": {
@@ -82,6 +93,9 @@ def generator_header(task: str, style: str, seed: int = 0, images: bool = True, 
             "style": dataclasses.asdict(get_style(style)),
         },
     }
+    if images and tuple(cameras) != CAMERAS:
+        header["config"]["cameras"] = list(cameras)
+    return header
 
 
 def _results(jobs: list[tuple], workers: int) -> Iterator[tuple[int, Demo | None, int, list[int]]]:
@@ -104,19 +118,27 @@ def generate(
     image_size: int = 128,
     images: bool = True,
     progress: bool = True,
+    cameras: tuple[str, ...] = CAMERAS,
 ) -> Path:
     """Write (or complete) `out/<task>/<style>.h5` with `episodes` successful demos."""
     from tqdm import tqdm
 
     path = output_path(out, task, style)
-    header = generator_header(task, style, seed, images, image_size)
+    cameras = tuple(cameras)
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown or not cameras:
+        from stair_bench.errors import ConfigError
+
+        raise ConfigError(f"cameras must be some of {list(CAMERAS)}, got {list(cameras)}")
+    header = generator_header(task, style, seed, images, image_size, cameras)
     writer = DemoWriter(path, header, extra={"versions": versions()})
     bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=f"{task} {style}", disable=not progress)
     try:
         while writer.count < episodes:
             need = episodes - writer.count
             jobs = [
-                (task, style, seed, i, images, image_size) for i in range(writer.next_index, writer.next_index + need)
+                (task, style, seed, i, images, image_size, cameras)
+                for i in range(writer.next_index, writer.next_index + need)
             ]
             for index, demo, attempts, failed in _results(jobs, workers):
                 if demo is None:

@@ -31,6 +31,12 @@ class Profile:
     checkpoint_every: int = 500
     pretrain_steps: int = 500  # a policy's pre-training before the main loop (STAIR's small video VAE)
     pretrain_batch: int = 16
+    obs_mode: str = "rgb"  # the track: "rgb" (policies see camera images) or "state" (the privileged state)
+    cameras: tuple[str, ...] = CAMERAS  # recorded with the demos (on the state track: video for STAIR's clips)
+
+    def __post_init__(self) -> None:
+        if self.obs_mode not in ("rgb", "state"):
+            raise ConfigError(f"profile {self.name!r}: obs_mode must be 'rgb' or 'state', got {self.obs_mode!r}")
 
     @property
     def budget(self) -> Budget:
@@ -38,8 +44,9 @@ class Profile:
 
     @property
     def observation(self) -> dict[str, Any]:
-        """The observation track a run of this profile trains and is evaluated on."""
-        return {"mode": "rgb", "image_size": self.image_size, "cameras": list(CAMERAS)}
+        """The observation track a run of this profile trains and is evaluated on, and the
+        images its demos record."""
+        return {"mode": self.obs_mode, "image_size": self.image_size, "cameras": list(self.cameras)}
 
 
 PROFILES: dict[str, Profile] = {
@@ -50,11 +57,24 @@ PROFILES: dict[str, Profile] = {
                "flow_steps": 4},
         checkpoint_every=10, pretrain_steps=3,
     ),
-    # The most informative study a 2-core machine finishes in about an hour per row.
+    # The state track's plumbing, like smoke (CI and tests).
+    "smoke-state": Profile(
+        "smoke-state", episodes=1, image_size=32, steps=20, batch_size=8, lr=3e-4, trials=1, max_steps=40,
+        model={"dim": 32, "queries": 4, "query_layers": 1, "expert_layers": 1, "horizon": 8, "flow_steps": 4},
+        checkpoint_every=10, pretrain_steps=3, obs_mode="state", cameras=("primary",),
+    ),
+    # The most informative image study a 2-core machine finishes in about an hour per row.
     "cpu": Profile(
         "cpu", episodes=10, image_size=64, steps=6000, batch_size=32, lr=3e-4, trials=5, max_steps=None,
         model={"dim": 128, "cnn_width": 32, "expert_layers": 4, "horizon": 16, "vae_base_dim": 8, "video_size": 32},
         pretrain_steps=300, pretrain_batch=16,
+    ),
+    # The state track on 2 cores: policies see the privileged state (STAIR's clips stay video,
+    # the primary camera at 32 px); about 45 minutes per row, training plus evaluation.
+    "state": Profile(
+        "state", episodes=50, image_size=32, steps=15000, batch_size=256, lr=5e-4, trials=50, max_steps=None,
+        model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8},
+        checkpoint_every=1000, pretrain_steps=300, pretrain_batch=16, obs_mode="state", cameras=("primary",),
     ),
     # The paper's protocol: 100 demos per task, 15 trials per task; for a GPU.
     "paper": Profile(
@@ -74,6 +94,6 @@ def get_profile(name: str) -> Profile:
 def profile_from_dict(d: dict[str, Any], where: str) -> Profile:
     """A profile as a run recorded it."""
     try:
-        return Profile(**d)
+        return Profile(**{**d, "cameras": tuple(d.get("cameras", CAMERAS))})
     except TypeError as e:
         raise ConfigError(f"{where}: its profile does not fit this stair-bench ({e}); retrain the run") from None

@@ -35,7 +35,8 @@ def ensure_data(tasks: Sequence[str], style: str, profile: Profile, out: Path, p
     paths = []
     for task in tasks:
         path = output_path(out, task, style)
-        header = generator_header(task, style, image_size=obs["image_size"])
+        cameras = tuple(obs["cameras"])
+        header = generator_header(task, style, image_size=obs["image_size"], cameras=cameras)
         fix = f"delete it to regenerate it, or pass another --data-dir than {out.parent}"
         count = 0
         if path.exists():
@@ -44,10 +45,12 @@ def ensure_data(tasks: Sequence[str], style: str, profile: Profile, out: Path, p
                 missing = [c for c in obs["cameras"] if c not in f.cameras]
                 if missing:
                     raise ConfigError(f"{path} has no {missing} images (it has {f.cameras}); {fix}")
+                if obs["mode"] == "state" and len(f) and "state" not in f.groups[0]["obs"]:
+                    raise ConfigError(f"{path} records no privileged state (an older file); {fix}")
                 count = len(f)
         if count < profile.episodes or parts_dir(path).exists():
             generate(task, style, profile.episodes, out=out, image_size=obs["image_size"], workers=default_workers(),
-                     progress=progress)  # fmt: skip
+                     progress=progress, cameras=cameras)  # fmt: skip
         paths.append(path)
     return paths
 
@@ -141,18 +144,22 @@ class Batches:
         return batch
 
 
-def training_chunks(datasets: Sequence[DemoDataset], horizon: int, limit: int = 50_000) -> tuple[torch.Tensor, ...]:
-    """Every sample's action chunk (N, H, 14) and start qpos (N, 14), as the dataset pads them,
-    for fitting the normalisers; a fixed random subset of `limit` samples on large data."""
-    chunks, qpos = [], []
+def training_chunks(datasets: Sequence[DemoDataset], horizon: int, limit: int = 50_000) -> dict[str, torch.Tensor]:
+    """Every sample's action chunk (`chunks`, (N, H, 14)) and start qpos (`qpos`, (N, 14)), as
+    the dataset pads them, and its `state` where the data has one, for fitting the normalisers;
+    a fixed random subset of `limit` samples on large data."""
+    out: dict[str, list] = {"chunks": [], "qpos": [], "state": []}
     for ds in datasets:
         for d in ds.demos:
             n = len(d["actions"])
             steps = np.minimum(np.arange(n)[:, None] + np.arange(horizon), n - 1)
-            chunks.append(d["actions"][steps])
-            qpos.append(d["obs/qpos"])
-    chunks, qpos = np.concatenate(chunks), np.concatenate(qpos)
-    if len(qpos) > limit:
-        keep = np.sort(np.random.default_rng(0).choice(len(qpos), limit, replace=False))
-        chunks, qpos = chunks[keep], qpos[keep]
-    return torch.from_numpy(chunks), torch.from_numpy(qpos)
+            out["chunks"].append(d["actions"][steps])
+            out["qpos"].append(d["obs/qpos"])
+            if "obs/state" in d:
+                out["state"].append(d["obs/state"])
+    arrays = {k: np.concatenate(v) for k, v in out.items() if v and len(v) == len(out["qpos"])}
+    n = len(arrays["qpos"])
+    if n > limit:
+        keep = np.sort(np.random.default_rng(0).choice(n, limit, replace=False))
+        arrays = {k: v[keep] for k, v in arrays.items()}
+    return {k: torch.from_numpy(v) for k, v in arrays.items()}

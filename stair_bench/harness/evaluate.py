@@ -25,7 +25,6 @@ from stair_bench.env import StairBenchEnv
 from stair_bench.errors import ConfigError
 from stair_bench.harness.checkpoint import load_run
 from stair_bench.harness.config import Profile
-from stair_bench.robot import CAMERAS
 
 EVAL_SEED_BASE = 1_000_000_000
 
@@ -64,7 +63,14 @@ def rollout(
     video: bool = False,
     execution: str = "receding",
 ) -> dict:
-    env = StairBenchEnv(task, obs_mode="rgb", image_size=profile.image_size, render_mode="rgb_array" if video else None)
+    track = profile.observation
+    env = StairBenchEnv(
+        task,
+        obs_mode=track["mode"],
+        image_size=track["image_size"],
+        cameras=tuple(track["cameras"]),
+        render_mode="rgb_array" if video else None,
+    )
     obs, _ = env.reset(seed=seed)
     horizon = (
         env.task.max_episode_steps if profile.max_steps is None else min(profile.max_steps, env.task.max_episode_steps)
@@ -80,11 +86,7 @@ def rollout(
     terminated = False
     while steps < horizon and not success and not terminated:
         if steps % replan == 0:
-            batch = {
-                "images": torch.from_numpy(np.stack([obs[f"{c}_image"] for c in CAMERAS]))[None].to(dev),
-                "qpos": torch.from_numpy(obs["qpos"])[None].to(dev),
-                "task": torch.tensor([task_index], device=dev),
-            }
+            batch = observation_batch(obs, track, task_index, dev)
             chunk = model.act(batch, generator=generator)[0].cpu().numpy()
             if execution == "ensemble":
                 ensemble.add(steps, chunk)
@@ -108,6 +110,16 @@ def rollout(
         "reached": reached,
         "_frames": frames,
     }
+
+
+def observation_batch(obs: dict[str, np.ndarray], track: dict, task_index: int, dev) -> dict[str, torch.Tensor]:
+    """A policy's inference batch (of one) from an env observation of the run's track."""
+    batch = {"qpos": torch.from_numpy(obs["qpos"])[None].to(dev), "task": torch.tensor([task_index], device=dev)}
+    if track["mode"] == "state":
+        batch["state"] = torch.from_numpy(obs["state"])[None].to(dev)
+    else:
+        batch["images"] = torch.from_numpy(np.stack([obs[f"{c}_image"] for c in track["cameras"]]))[None].to(dev)
+    return batch
 
 
 _LOADED: dict = {}

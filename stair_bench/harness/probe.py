@@ -73,7 +73,7 @@ def probe(
     """Per task: chunk errors (and the policy's own diagnostics) on `frames` frames of the
     run's training demos, or of held-out demos in `demos` (the gap between the two is how much
     the policy memorised its scenes)."""
-    from stair_bench.data.dataset import DemoDataset
+    from stair_bench.harness import setup
     from stair_bench.harness.checkpoint import load_run
 
     model, spec, step, dev = load_run(run, "cpu")
@@ -90,9 +90,9 @@ def probe(
         "legend": model.diagnostics_legend,
         "tasks": {},
     }
-    keys = dict.fromkeys(("images", "qpos", "actions", "action_mask", *model.batch_keys))
+    keys = dict.fromkeys(("qpos", "actions", "action_mask", *model.batch_keys))
     for task, path in _files(spec, data_dir, demos).items():
-        ds = DemoDataset(path, horizon=model.cfg.horizon, clip_offsets=model.clip_offsets)
+        ds = setup.dataset(spec, model, path, episodes=None)
         phase = np.concatenate([d["phase"] for d in ds.demos])  # samples are numbered demo by demo
         idx = _frames(phase, min(frames, len(ds)), rng)
         items = [ds[int(i)] for i in idx]

@@ -45,7 +45,7 @@ class RunSpec:
 
     @property
     def model_config(self) -> ModelConfig:
-        return ModelConfig(n_tasks=len(self.task_index), **self.profile.model)
+        return ModelConfig(n_tasks=len(self.task_index), observation=self.profile.obs_mode, **self.profile.model)
 
     @property
     def observation(self) -> dict[str, Any]:

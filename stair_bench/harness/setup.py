@@ -31,20 +31,34 @@ def build(
     model = spec.preset.build(cfg).to(device)
     if in_memory is None:
         in_memory = fits_in_memory(files, spec.profile.image_size)
-    datasets = [
-        DemoDataset(
-            f,
-            horizon=cfg.horizon,
-            clip_offsets=model.clip_offsets,
-            key_window=spec.preset.resample.radius,
-            in_memory=in_memory,
-            episodes=spec.profile.episodes,
-        )
-        for f in files
-    ]
+    datasets = [dataset(spec, model, f, in_memory) for f in files]
     index = [spec.task_index[t] for t in spec.tasks]
     batches = Batches(datasets, spec.preset.resample, spec.profile.batch_size, spec.seed, model.batch_keys, index)
     if fit:
-        chunks, qpos = training_chunks(datasets, cfg.horizon)
-        model.fit_statistics(chunks.to(device), qpos.to(device))
+        model.fit_statistics({k: v.to(device) for k, v in training_chunks(datasets, cfg.horizon).items()})
     return Setup(model, datasets, batches)
+
+
+def cameras_needed(spec: RunSpec, model: Policy) -> list[str]:
+    """The cameras a policy's batches read: every one for image observations, the first (the
+    primary camera) for a video clip alone, none on the state track without video."""
+    cams = list(spec.observation["cameras"])
+    if "images" in model.batch_keys:
+        return cams
+    return cams[:1] if "clip" in model.batch_keys else []
+
+
+def dataset(
+    spec: RunSpec, model: Policy, path: Path, in_memory: bool = False, episodes: int | None = -1
+) -> DemoDataset:
+    """One demo file as the policy trains on it (`episodes=-1`: the profile's number of demos)."""
+    return DemoDataset(
+        path,
+        horizon=model.cfg.horizon,
+        clip_offsets=model.clip_offsets,
+        cameras=cameras_needed(spec, model),
+        key_window=spec.preset.resample.radius,
+        in_memory=in_memory,
+        episodes=spec.profile.episodes if episodes == -1 else episodes,
+        state_slots=model.cfg.state_slots if spec.observation["mode"] == "state" else None,
+    )

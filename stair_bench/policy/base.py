@@ -39,6 +39,8 @@ class ModelConfig:
     relative_actions: bool = True  # learn chunks as offsets from the current qpos (ActionCodec)
     vae_base_dim: int = 16  # STAIR's small video VAE (without Wan 2.1 weights)
     video_size: int = 0  # STAIR clips resized to this before the VAE (0: the images' size)
+    observation: str = "rgb"  # the track: "rgb" (camera images) or "state" (the privileged state)
+    state_slots: int = 8  # state track: slots of 9 numbers a state is padded to (the largest task has 7)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +96,8 @@ class Policy(nn.Module):
         self.cfg = cfg
         self.options = self.config_class() if options is None else options
         self.noise: torch.Generator | None = None
+        # the observation a batch carries depends on the track
+        self.batch_keys = ("state" if cfg.observation == "state" else "images", *Policy.batch_keys[1:])
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The training loss of a batch (a scalar)."""
@@ -104,13 +108,18 @@ class Policy(nn.Module):
         raise NotImplementedError
 
     # --- hooks, no-ops by default --------------------------------------------------------------
-    def fit_statistics(self, chunks: torch.Tensor, qpos: torch.Tensor) -> None:
-        """Fit data statistics on the training data's action chunks (N, H, 14) and start qpos
-        (N, 14) before training: by default the `action_norm` and `qpos_norm` a policy has."""
+    def fit_statistics(self, stats: dict[str, torch.Tensor]) -> None:
+        """Fit data statistics before training on the training data's action chunks
+        (`chunks`, (N, H, 14)), start qpos (`qpos`, (N, 14)) and, on the state track, states
+        (`state`, (N, S)): by default the `action_norm`, `qpos_norm` and the encoder's `fit`
+        where the policy has them."""
         if isinstance(getattr(self, "action_norm", None), nn.Module):
-            self.action_norm.fit(chunks, qpos)
+            self.action_norm.fit(stats["chunks"], stats["qpos"])
         if isinstance(getattr(self, "qpos_norm", None), nn.Module):
-            self.qpos_norm.fit(qpos)
+            self.qpos_norm.fit(stats["qpos"])
+        encoder = getattr(self, "encoder", None)
+        if "state" in stats and hasattr(encoder, "fit"):
+            encoder.fit(stats["state"])
 
     def describe(self) -> str:
         """Which encoders the policy uses (recorded with every result)."""

@@ -1,5 +1,7 @@
-"""The observation encoder (the paper's VLM slot): camera images + proprioception + the task's
-instruction -> a sequence of tokens.
+"""The observation encoders (the paper's VLM slot): an observation + proprioception + the
+task's instruction -> a sequence of tokens. `ObservationEncoder` reads camera images (the image
+track), `StateEncoder` the privileged state (the state track); `make_encoder` picks by the
+model config, and everything after the tokens is the same on both tracks.
 
 Small and trained from scratch so that it runs on a CPU: per camera a strided CNN with
 GroupNorm whose last feature map is cut into spatial tokens; a linear token for the joint
@@ -71,9 +73,63 @@ class ObservationEncoder(nn.Module):
     def n_tokens(self) -> int:
         return sum(c.pos.shape[0] for c in self.cameras) + 2
 
-    def forward(self, images: torch.Tensor, proprio: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        x = images.permute(0, 1, 4, 2, 3)  # (B, cams, 3, H, W)
+    def forward(self, batch: dict[str, torch.Tensor], proprio: torch.Tensor) -> torch.Tensor:
+        """Tokens of `batch["images"]` and `batch["task"]`, with the normalised `proprio`."""
+        x, task = batch["images"].permute(0, 1, 4, 2, 3), batch["task"]  # (B, cams, 3, H, W)
         tokens = [cnn(x[:, i]) + self.camera_embed[i] for i, cnn in enumerate(self.cameras)]
         tokens.append(self.proprio(proprio).unsqueeze(1))
         tokens.append(self.instruction(task).unsqueeze(1))
         return self.norm(torch.cat(tokens, dim=1))
+
+
+SLOT = 9  # numbers per state slot: a position and a 6-D rotation (env.STATE_SLOT)
+
+
+def pad_state(state: torch.Tensor, slots: int) -> torch.Tensor:
+    """(B, 9 k) states of a task with k slots -> (B, 9 slots), zero-padded."""
+    width = SLOT * slots
+    if state.shape[-1] > width:
+        raise ValueError(f"a state of {state.shape[-1]} numbers does not fit {slots} slots of {SLOT}")
+    return torch.nn.functional.pad(state.float(), (0, width - state.shape[-1]))
+
+
+class StateEncoder(nn.Module):
+    """The privileged state (the env's `state`: slots of 9 numbers, padded to `slots`) +
+    proprioception + a task id -> one token per slot (an MLP per slot position: its meaning is
+    the task's, which the instruction token names), one for the joints, one for the task.
+    States are standardised per number with statistics fitted on the training data (`fit`)."""
+
+    def __init__(self, slots: int = 8, n_tasks: int = 8, proprio_dim: int = 14, dim: int = 128) -> None:
+        super().__init__()
+        self.slots = slots
+        self.register_buffer("mean", torch.zeros(slots * SLOT))
+        self.register_buffer("std", torch.ones(slots * SLOT))
+        self.slot_mlps = nn.ModuleList(
+            nn.Sequential(nn.Linear(SLOT, dim), nn.SiLU(), nn.Linear(dim, dim)) for _ in range(slots)
+        )
+        self.proprio = nn.Sequential(nn.Linear(proprio_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.instruction = nn.Embedding(n_tasks, dim)
+        self.norm = nn.LayerNorm(dim)
+        self.dim = dim
+
+    @property
+    def n_tokens(self) -> int:
+        return self.slots + 2
+
+    def fit(self, states: torch.Tensor) -> None:
+        flat = pad_state(states.reshape(-1, states.shape[-1]), self.slots)
+        self.mean.copy_(flat.mean(0))
+        self.std.copy_(flat.std(0).clamp(min=1e-3))  # padding stays 0: (0 - 0) / 1e-3
+
+    def forward(self, batch: dict[str, torch.Tensor], proprio: torch.Tensor) -> torch.Tensor:
+        x = ((pad_state(batch["state"], self.slots) - self.mean) / self.std).view(-1, self.slots, SLOT)
+        tokens = [mlp(x[:, i]) for i, mlp in enumerate(self.slot_mlps)]
+        tokens += [self.proprio(proprio), self.instruction(batch["task"])]
+        return self.norm(torch.stack(tokens, dim=1))
+
+
+def make_encoder(cfg) -> nn.Module:
+    """The observation encoder of a model config's track."""
+    if cfg.observation == "state":
+        return StateEncoder(cfg.state_slots, cfg.n_tasks, cfg.action_dim, cfg.dim)
+    return ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)

@@ -17,7 +17,7 @@ from torch import nn
 
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
 from stair_bench.policy.base import ModelConfig, Policy, PolicyConfig
-from stair_bench.policy.encoder import ObservationEncoder
+from stair_bench.policy.encoder import make_encoder
 from stair_bench.policy.query import QFormer
 
 __all__ = ["ActionCodec", "BCPolicy", "ChunkPolicy", "ModelConfig", "Normalizer", "weighted_mean"]
@@ -83,13 +83,17 @@ def weighted_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torc
     return (w * per_sample).sum() / w.sum().clamp(min=1e-8)
 
 
-OBSERVATION_ENCODER = "observation: CNN + GroupNorm per camera, from scratch"
+def observation_encoder(cfg: ModelConfig) -> str:
+    """What `describe` says of the observation encoder of a config's track."""
+    if cfg.observation == "state":
+        return "observation: privileged state, an MLP per slot"
+    return "observation: CNN + GroupNorm per camera, from scratch"
 
 
 class ChunkPolicy(Policy):
     def __init__(self, cfg: ModelConfig, options: PolicyConfig | None = None) -> None:
         super().__init__(cfg, options)
-        self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
+        self.encoder = make_encoder(cfg)
         self.query = QFormer(cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
         self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.dim, cfg.expert_layers, cfg.heads)
         self.flow = FlowMatching(steps=cfg.flow_steps)
@@ -97,10 +101,10 @@ class ChunkPolicy(Policy):
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
 
     def describe(self) -> str:
-        return OBSERVATION_ENCODER
+        return observation_encoder(self.cfg)
 
     def context(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
+        tokens = self.encoder(batch, self.qpos_norm(batch["qpos"]))
         return torch.cat([tokens, self.query(tokens)], dim=1)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -117,7 +121,7 @@ class ChunkPolicy(Policy):
 class BCPolicy(Policy):
     def __init__(self, cfg: ModelConfig, options: PolicyConfig | None = None) -> None:
         super().__init__(cfg, options)
-        self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
+        self.encoder = make_encoder(cfg)
         self.head = nn.Sequential(
             nn.Linear(cfg.dim, 4 * cfg.dim), nn.SiLU(), nn.Linear(4 * cfg.dim, cfg.horizon * cfg.action_dim)
         )
@@ -125,10 +129,10 @@ class BCPolicy(Policy):
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
 
     def describe(self) -> str:
-        return OBSERVATION_ENCODER
+        return observation_encoder(self.cfg)
 
     def _predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
+        tokens = self.encoder(batch, self.qpos_norm(batch["qpos"]))
         return self.head(tokens.mean(dim=1)).view(-1, self.cfg.horizon, self.cfg.action_dim)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:

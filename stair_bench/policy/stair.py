@@ -28,8 +28,8 @@ from torch import nn
 
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
 from stair_bench.policy.base import Budget, ModelConfig, Policy, PolicyConfig, TrainingData
-from stair_bench.policy.encoder import ObservationEncoder
-from stair_bench.policy.models import OBSERVATION_ENCODER, ActionCodec, Normalizer, weighted_mean
+from stair_bench.policy.encoder import make_encoder
+from stair_bench.policy.models import ActionCodec, Normalizer, observation_encoder, weighted_mean
 from stair_bench.policy.query import QFormer
 
 
@@ -133,8 +133,8 @@ class StairPolicy(Policy):
         super().__init__(cfg, options)
         vae_path = self.options.vae_path or None
         self.clip_offsets = tuple(self.options.clip_offsets)
-        self.batch_keys = (*Policy.batch_keys, "clip")
-        self.encoder = ObservationEncoder(cfg.n_cameras, cfg.n_tasks, cfg.action_dim, cfg.dim, cfg.cnn_width, cfg.grid)
+        self.batch_keys = (*self.batch_keys, "clip")  # on either track: the clip is video
+        self.encoder = make_encoder(cfg)
         self.query = QFormer(cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
         self.video = VideoEncoder(vae_path, base_dim=cfg.vae_base_dim, size=cfg.video_size)
         self.projector = Projector(self.video.z_dim, cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
@@ -148,7 +148,7 @@ class StairPolicy(Policy):
         self.video.freeze()
 
     def describe(self) -> str:
-        return f"{OBSERVATION_ENCODER}; video: {self.video.name}"
+        return f"{observation_encoder(self.cfg)}; video: {self.video.name}"
 
     # --- the training recipe ------------------------------------------------------------------
     def prepare(self, data: TrainingData, budget: Budget, fresh: bool) -> dict[str, Any]:
@@ -232,7 +232,7 @@ class StairPolicy(Policy):
         return F.normalize(cond, dim=-1) * cond.shape[-1] ** 0.5
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
+        tokens = self.encoder(batch, self.qpos_norm(batch["qpos"]))
         actions = self.action_norm.encode(batch["actions"], batch["qpos"])
         mask = batch.get("action_mask")
         if self.stage == 1:
@@ -249,7 +249,7 @@ class StairPolicy(Policy):
 
     @torch.no_grad()
     def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
+        tokens = self.encoder(batch, self.qpos_norm(batch["qpos"]))
         return self.act_on(tokens, self.query(tokens), batch["qpos"], generator)
 
     diagnostics_legend: ClassVar[str] = (
@@ -268,7 +268,7 @@ class StairPolicy(Policy):
         condition and the video one; `spread`: mean cosine between the video conditions of
         different frames (near 1: collapsed); the chunk error under the true condition and under
         a shuffled one (other frames'): shuffled as good as true means the condition is ignored."""
-        tokens = self.encoder(batch["images"], self.qpos_norm(batch["qpos"]), batch["task"])
+        tokens = self.encoder(batch, self.qpos_norm(batch["qpos"]))
         predicted, true = self.query(tokens), self.dynamic_condition(batch)
         n = len(true)
         flat = F.normalize(true.flatten(1), dim=-1)

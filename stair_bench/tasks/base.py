@@ -117,6 +117,18 @@ class Task(abc.ABC):
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         """Target-relative error (dx, dy, dz [m], angle [rad]) of the acting TCP or held object."""
 
+    # --- the state track's privileged observation ----------------------------------------------
+    #: Names of `state_scalars`, the task's phase-relevant numbers beyond poses (a lock's turn).
+    scalar_names: ClassVar[tuple[str, ...]] = ()
+
+    def target_pose(self, data: mujoco.MjData) -> np.ndarray:
+        """(4, 4) world pose the held object must reach (its insertion goal)."""
+        return self.insertion(data).goal
+
+    def state_scalars(self, data: mujoco.MjData) -> tuple[float, ...]:
+        """Values of `scalar_names` in this state."""
+        return ()
+
     def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """World pose of each task object: (7,) position [m] + quaternion (w, x, y, z)."""
         return {n: data.qpos[a : a + 7].copy() for n, a in self.qpos_adr.items()}

@@ -22,7 +22,7 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.geometry import yaw_quat
+from stair_bench.geometry import body_pose, yaw_quat
 from stair_bench.tasks.base import ContactProbe, Evaluation, Task
 from stair_bench.tasks.registry import register
 
@@ -81,6 +81,12 @@ class LiftBlock(Task):
         held = self._held(data)
         high = bool(data.xpos[self._body, 2] - HALF_SIZE_M >= LIFT_HEIGHT_M)
         return Evaluation(held and high, {"held": held, "high": high})
+
+    def target_pose(self, data: mujoco.MjData) -> np.ndarray:
+        """The cube as it is, raised by the lift height."""
+        pose = body_pose(data, self._body)
+        pose[2, 3] += LIFT_HEIGHT_M
+        return pose
 
     def pose_error(self, data: mujoco.MjData) -> np.ndarray:
         tcp, tcp_rot = self.robot.tcp_pose(data, "right")

@@ -271,6 +271,12 @@ class OpenLock(Task):
         ang = float(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))
         return min(ang, abs(np.pi - ang))  # the blade is symmetric under a half turn
 
+    scalar_names = ("pin_depth", "cylinder_turn", "shackle_rise")
+
+    def state_scalars(self, data: mujoco.MjData) -> tuple[float, ...]:
+        m = self.mechanism(data)
+        return (m["pin"], m["cylinder"], m["shackle"])
+
     def mechanism(self, data: mujoco.MjData) -> dict[str, float]:
         """Pin depression [m], cylinder turn [rad] and shackle rise [m]."""
         return {n.removeprefix("lock_"): float(data.qpos[a]) for n, a in self._joint.items()}
