@@ -19,7 +19,7 @@ def test_shapes_and_a_finite_loss_that_trains_every_part():
     qf = QFormer(dim=64, n_queries=8, layers=1)
     expert = ActionExpert(action_dim=14, horizon=8, dim=64, layers=2)
     images = torch.randint(0, 255, (2, 3, 64, 64, 3), dtype=torch.uint8)  # channel-last, as served
-    tokens = enc(images, torch.randn(2, 14), torch.tensor([0, 5]))
+    tokens = enc({"images": images, "task": torch.tensor([0, 5])}, torch.randn(2, 14))
     assert tokens.shape == (2, enc.n_tokens, 64) == (2, 3 * 16 + 2, 64)
     cond = qf(tokens)
     assert cond.shape == (2, 8, 64)
@@ -36,7 +36,8 @@ def test_shapes_and_a_finite_loss_that_trains_every_part():
     loss.mean().backward()
     opt.step()
     opt.zero_grad()
-    context = torch.cat([enc(images, torch.randn(2, 14), torch.tensor([0, 5])), qf(tokens.detach())], dim=1)
+    tokens2 = enc({"images": images, "task": torch.tensor([0, 5])}, torch.randn(2, 14))
+    context = torch.cat([tokens2, qf(tokens.detach())], dim=1)
     fm.loss(expert, actions, context, mask).mean().backward()
     for name, module in (("encoder", enc), ("query", qf), ("expert", expert)):
         grads = [p.grad for p in module.parameters() if p.requires_grad]

@@ -1,0 +1,117 @@
+"""The state track: the privileged state observation, its storage, and runs that train on it."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from stair_bench.cli import main
+from stair_bench.env import STATE_SLOT, StairBenchEnv
+from stair_bench.tasks import paper_tasks
+
+TASKS = [t.name for t in paper_tasks()]
+
+
+@pytest.mark.parametrize("task", [*TASKS, "lift_block"])
+def test_the_state_is_a_fixed_layout_of_the_scene(task):
+    env = StairBenchEnv(task, obs_mode="state")
+    layout = env.state_layout
+    assert layout[:2] == ("left_tcp", "right_tcp") and "target" in layout
+    sizes = set()
+    for seed in (11, 12):
+        obs, info = env.reset(seed=seed)
+        assert env.observation_space.contains(obs)
+        state = obs["state"].reshape(-1, STATE_SLOT)
+        sizes.add(state.shape)
+        slot = dict(zip(layout, state, strict=True))
+        np.testing.assert_allclose(slot["right_tcp"][:3], info["tcp_pos"][1], atol=1e-6)
+        for name in env.task.objects:  # each object's position and the first two rotation columns
+            pose = info["object_poses"][name]
+            np.testing.assert_allclose(slot[name][:3], pose[:3], atol=1e-6)
+            rot = env.data.xmat[env.task.body_id[name]].reshape(3, 3)
+            np.testing.assert_allclose(slot[name][3:], np.concatenate([rot[:, 0], rot[:, 1]]), atol=1e-6)
+        target = env.task.target_pose(env.data)
+        np.testing.assert_allclose(slot["target"][:3], target[:3, 3], atol=1e-6)
+        for pose in state[[i for i, n in enumerate(layout) if n != "scalars"]]:  # unit, orthogonal columns
+            a, b = pose[3:6], pose[6:]
+            assert np.linalg.norm(a) == pytest.approx(1, abs=1e-5) and abs(a @ b) < 1e-5
+        if env.task.scalar_names:
+            n = len(env.task.scalar_names)
+            np.testing.assert_allclose(slot["scalars"][:n], env.task.state_scalars(env.data), atol=1e-6)
+            assert not slot["scalars"][n:].any()
+    assert len(sizes) == 1  # the same size on every seed
+    env.close()
+
+
+def test_the_lock_state_follows_its_mechanism():
+    env = StairBenchEnv("open_lock", obs_mode="state")
+    env.reset(seed=3)
+    env.task.construct(env.data, "solved")
+    import mujoco
+
+    mujoco.mj_forward(env.model, env.data)
+    scalars = env.privileged_state().reshape(-1, STATE_SLOT)[-1]
+    assert env.state_layout[-1] == "scalars" and env.task.scalar_names == ("pin_depth", "cylinder_turn", "shackle_rise")
+    assert scalars[2] > 0.0  # the solved lock's shackle is up
+    env.close()
+
+
+def test_state_mode_passes_the_gymnasium_checker():
+    env = gym.make("StairBench/OpenLock-v0", obs_mode="state")
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def test_demo_files_record_the_state_and_the_dataset_pads_it(tmp_path):
+    from stair_bench.data.dataset import DemoDataset
+    from stair_bench.data.reader import DemoFile
+    from stair_bench.demos.generate import generate
+
+    path = generate("stack_bowls", "fluent", 1, out=tmp_path, images=False, progress=False)
+    with DemoFile(path) as f:
+        stored = f.demo(0)["obs/state"]
+    assert stored.shape[1] == STATE_SLOT * 5  # 2 TCPs, 2 bowls, target
+    ds = DemoDataset(path, horizon=4, cameras=[], state_slots=8)
+    item = ds[7]
+    assert item["state"].shape == (72,) and "images" not in item and "clip" not in item
+    np.testing.assert_array_equal(item["state"][:45].numpy(), stored[7])
+    assert not item["state"][45:].any()
+
+
+@pytest.mark.parametrize("policy", ["baseline", "stair"])
+def test_a_state_track_run_trains_and_evaluates(policy, tmp_path_factory, capsys):
+    out = tmp_path_factory.mktemp("runs")
+    data = tmp_path_factory.getbasetemp() / "state-data"
+    argv = ["run", "--policy", policy, "--profile", "smoke-state", "--tasks", "stack_bowls", "open_lock"]
+    assert main([*argv, "--out", str(out), "--data-dir", str(data), "--device", "cpu"]) == 0
+    (results,) = out.glob("*/results.json")
+    res = json.loads(results.read_text())
+    assert res["profile"] == "smoke-state" and len(res["trials"]) == 2
+    assert res["encoder"].startswith("observation: privileged state")
+    config = json.loads((results.parent / "config.json").read_text())
+    assert config["observation"] == {"mode": "state", "image_size": 32, "cameras": ["primary"]}
+    assert config["model"]["observation"] == "state"
+    if policy == "stair":  # the dynamic feature still comes from video: the primary camera's clip
+        assert "video: small AutoencoderKLWan" in res["encoder"]
+    from stair_bench.data.reader import DemoFile
+
+    with DemoFile(data / "smoke-state" / "stack_bowls" / "fluent.h5") as f:
+        assert f.cameras == ["primary"] and f.demo(0)["obs/primary"].shape[1:] == (32, 32, 3)
+    assert "overall" in capsys.readouterr().out
+
+
+def test_state_track_evaluation_does_not_depend_on_workers(tmp_path):
+    from stair_bench.harness.evaluate import evaluate
+    from stair_bench.harness.train import train
+
+    run = train("bc", "fluent", ["stack_bowls"], "smoke-state", tmp_path, tmp_path / "data", "cpu", progress=False)
+    one = json.loads(evaluate(run, trials=2, device="cpu", progress=False).read_text())["trials"]
+    two = json.loads(evaluate(run, trials=2, device="cpu", progress=False, workers=2).read_text())["trials"]
+    assert one == two
+    model = torch.load(run / "checkpoint.pt", weights_only=False)["model"]
+    assert model["encoder.std"].shape == (72,)  # the state normaliser, fitted and saved
