@@ -12,7 +12,10 @@ of the task's objects (`Task.objects`), the target pose of the held object
 (`Task.target_pose`) and, where the task has them, its scalars (`Task.scalar_names`, zero-padded
 to 9). obs_mode="rgb+state" gives both (what demo recording uses).
 `info` carries `is_success` every step plus privileged state for tools: the task's
-sub-conditions, TCP positions and object poses.
+sub-conditions, TCP positions and object poses. A physics blow-up (MuJoCo's instability
+warnings: NaN, Inf or huge positions, velocities or accelerations, after which MuJoCo resets
+the data itself) ends the episode as a failure, with `info["physics_error"]` naming the
+warning; no success is reported in that step or after it.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 from stair_bench.errors import ConfigError, DisplayError, ShapeError, StairBenchError
 from stair_bench.rendering import CameraRig
 from stair_bench.robot import ARM_SIDES, CAMERAS, CONTROL_HZ, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
-from stair_bench.tasks import Task, get_task
+from stair_bench.tasks import Evaluation, Task, get_task
 
 ObsMode = Literal["rgb", "state", "rgb+state"]
 OBS_MODES = ("rgb", "state", "rgb+state")
@@ -38,6 +41,12 @@ NO_DISPLAY = (
     "Use render_mode='rgb_array' or `stair-bench video` to record a clip instead."
 )
 ACTION_DIM = 14
+# MuJoCo's warnings that mean the simulation blew up (it resets mjData when they fire)
+INSTABILITY = {
+    int(mujoco.mjtWarning.mjWARN_BADQPOS): "bad qpos (NaN, Inf or huge position)",
+    int(mujoco.mjtWarning.mjWARN_BADQVEL): "bad qvel (NaN, Inf or huge velocity)",
+    int(mujoco.mjtWarning.mjWARN_BADQACC): "bad qacc (NaN, Inf or huge acceleration)",
+}
 
 
 def _image_hw(size: int | tuple[int, int]) -> tuple[int, int]:
@@ -101,6 +110,7 @@ class StairBenchEnv(gym.Env):
         self.render_hw = _image_hw(render_size)
         self.terminate_on_success = terminate_on_success
         self.substeps = task_cls.physics_substeps
+        self.physics_error: str | None = None  # set by a blow-up until the next reset
 
         spec = build_platform_spec(render_quality, timestep=task_cls.timestep())
         self.task.build(spec)
@@ -136,7 +146,8 @@ class StairBenchEnv(gym.Env):
     # --- gymnasium API ---------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_resetData(self.model, self.data)  # also clears the warning counters
+        self.physics_error: str | None = None
         self.data.qpos[self.robot.qpos_adr] = self.robot.home_ctrl
         self.data.ctrl[self._act] = self.robot.home_ctrl
         self.task.initialize_episode(self.data, self.np_random)
@@ -164,6 +175,13 @@ class StairBenchEnv(gym.Env):
         # mj_step leaves positions and contacts from before its last integration: recompute
         # them, so images, success and the task's tests all see the state that qpos holds.
         mujoco.mj_forward(self.model, self.data)
+        warned = [name for i, name in INSTABILITY.items() if self.data.warning[i].number]
+        if warned and self.physics_error is None:
+            self.physics_error = "; ".join(warned)
+        if self.physics_error is not None:  # a failure, whatever the reset state looks like
+            evaluation = Evaluation(False, {"physics_ok": False})
+            info = {**self._info(evaluation), "physics_error": self.physics_error}
+            return self._observation(), 0.0, True, False, info
         evaluation = self.task.evaluate(self.data)
         terminated = evaluation.success and self.terminate_on_success
         if self.render_mode == "human":

@@ -74,14 +74,20 @@ def tilted_down(heading: float, yaw: float = 0.0, pitch: float = np.deg2rad(-30.
 def axis_frame(z_axis: np.ndarray, x_hint=(1.0, 0.0, 0.0)) -> np.ndarray:
     """3x3 frame with the given z axis and x as close to `x_hint` (world x) as it can be: the
     frame of a round target, whose own yaw means nothing, so pose errors are comparable.
-    Plain float arithmetic: the tasks call it every control step."""
+    Defined for every nonzero axis: one (anti)parallel to the hint takes world y as its hint
+    instead (and world z if the hint was y). Plain float arithmetic: the tasks call it every
+    control step."""
     zx, zy, zz = (float(v) for v in z_axis)
     n = math.sqrt(zx * zx + zy * zy + zz * zz)
+    if not n > 0.0 or not math.isfinite(n):
+        raise ValueError(f"axis_frame needs a finite, nonzero axis, got {tuple(z_axis)}")
     zx, zy, zz = zx / n, zy / n, zz / n
-    hx, hy, hz = x_hint
-    d = hx * zx + hy * zy + hz * zz
-    xx, xy, xz = hx - d * zx, hy - d * zy, hz - d * zz
-    n = math.sqrt(xx * xx + xy * xy + xz * xz)
+    for hx, hy, hz in (tuple(float(v) for v in x_hint), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):
+        d = hx * zx + hy * zy + hz * zz
+        xx, xy, xz = hx - d * zx, hy - d * zy, hz - d * zz
+        n = math.sqrt(xx * xx + xy * xy + xz * xz)
+        if n > 1e-6:  # the hint is not along the axis
+            break
     xx, xy, xz = xx / n, xy / n, xz / n
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
     return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])

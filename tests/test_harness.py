@@ -148,6 +148,8 @@ def test_a_new_policy_is_a_preset_file_and_a_module(tmp_path, data_dir):
     assert "| mean/fluent | 0% [0, 79] (0/1)" in text or "| mean/fluent | 100% [21, 100] (1/1)" in text
     assert (tmp_path / "rep" / "table2_smoke.png").stat().st_size > 1000
     assert (tmp_path / "rep" / "coverage_smoke.png").exists()
+    assert (tmp_path / "rep" / "loss_smoke.png").stat().st_size > 1000  # the run's training loss
+    assert "![Training loss](loss_smoke.png)" in text
     bad = tmp_path / "bad.toml"
     bad.write_text('model = "tests.fixtures.mean_policy:Nope"\n')
     assert main(["train", "--policy", str(bad), "--profile", "smoke", "--tasks", *TASKS,

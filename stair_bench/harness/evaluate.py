@@ -108,6 +108,7 @@ def rollout(
         "success": success,
         "steps": steps,
         "reached": reached,
+        **({"physics_error": env.physics_error} if env.physics_error else {}),
         "_frames": frames,
     }
 

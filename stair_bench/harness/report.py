@@ -158,6 +158,42 @@ def resample_setting() -> tuple[int, float]:
     return rs.radius, rs.lambda_
 
 
+def plot_losses(cells: dict[str, dict], out: Path, title: str) -> bool:
+    """The training loss of every run (its log.jsonl), smoothed over 50 logged points, against
+    the step: whether training reached a plateau. False where no run logged a loss."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from stair_bench.paths import atomic_write
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    drawn = 0
+    for name, cell in sorted(cells.items()):
+        for run in cell["runs"]:
+            log = Path(run) / "log.jsonl"
+            if not log.exists():
+                continue
+            rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+            rows = [r for r in rows if "loss" in r and math.isfinite(r["loss"])]
+            if len(rows) < 2:
+                continue
+            steps, loss = np.array([r["step"] for r in rows]), np.array([r["loss"] for r in rows])
+            k = min(50, len(loss))
+            smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
+            ax.plot(steps[k - 1 :], smooth, label=name if drawn < 12 else None)
+            drawn += 1
+    if drawn:
+        ax.set(xlabel="training step", ylabel="loss (running mean of 50 logs)", title=title, yscale="log")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return bool(drawn)
+
+
 def plot_levels(entries: list[tuple[str, dict, dict]], out: Path, title: str) -> None:
     """Grouped bars per level: simulated rate with its Wilson interval, the paper's as a mark."""
     import matplotlib
@@ -286,6 +322,8 @@ def report(
             steps = ", ".join(str(s) for s in sorted(c["train_steps"], key=str))
             lines.append(f"- {name}: {len(c['runs'])} run(s), {steps} training steps; encoder: {c['encoder']}")
         lines.append("")
+        if figures and plot_losses(named, out / f"loss_{profile}.png", f"Training loss ({profile} profile)"):
+            lines += [f"![Training loss](loss_{profile}.png)", ""]
         # Table 2: methods x data by level (paper rows first, then anything else, e.g. a user's).
         t2 = [n for n in TABLE2 if n in rates] + sorted(n for n in rates if n not in TABLE2 and n not in TABLE1)
         cols = [*LEVELS, "overall"]

@@ -24,6 +24,9 @@ Success
 Alignment phase
     The coin's lowest point is within 20 mm (horizontally) of the slot's centre and less than
     15 mm above the lid, or the coin touches the safe.
+State observation (obs_mode="state"; each slot a position and a 6-D rotation, env.py)
+    left_tcp, right_tcp, coin, safe, coin_stand, target (the coin through the slot):
+    6 slots of 9, 54 numbers.
 """
 
 from __future__ import annotations

@@ -21,6 +21,9 @@ Success
 Alignment phase
     The stem's bottom is within 25 mm (horizontally) of the neck's axis and less than 40 mm
     above the neck's top, or the flower touches the vase.
+State observation (obs_mode="state"; each slot a position and a 6-D rotation, env.py)
+    left_tcp, right_tcp, flower, vase, holder, target (the flower fully in the neck):
+    6 slots of 9, 54 numbers.
 """
 
 from __future__ import annotations

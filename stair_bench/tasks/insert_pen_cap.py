@@ -21,6 +21,9 @@ Success
 Alignment phase
     The cap's mouth is within 25 mm (across the pen axis) and 40 mm (along it) of the pen's
     end, or the cap touches the pen.
+State observation (obs_mode="state"; each slot a position and a 6-D rotation, env.py)
+    left_tcp, right_tcp, pen, cap, pen_cup, target (the cap seated on the held pen):
+    6 slots of 9, 54 numbers.
 """
 
 from __future__ import annotations

@@ -29,6 +29,9 @@ Success
 Alignment phase
     The blade's tip is within 20 mm (horizontally) of the keyhole and less than 20 mm above
     it, or the key is inside the lock (touching its mechanism).
+State observation (obs_mode="state"; each slot a position and a 6-D rotation, env.py)
+    left_tcp, right_tcp, lock, key, key_stand, target (the key fully in the keyway),
+    scalars (pin depth [m], cylinder turn [rad], shackle rise [m]): 7 slots of 9, 63 numbers.
 """
 
 from __future__ import annotations

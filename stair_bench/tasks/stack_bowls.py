@@ -19,6 +19,9 @@ Success
 Alignment phase
     The small bowl is off the table and within 60 mm (horizontally) and 70 mm (above its
     resting height) of its goal in the large bowl, or touching the large bowl.
+State observation (obs_mode="state"; each slot a position and a 6-D rotation, env.py)
+    left_tcp, right_tcp, large_bowl, small_bowl, target (the small bowl's seat in the large
+    one): 5 slots of 9, 45 numbers.
 """
 
 from __future__ import annotations

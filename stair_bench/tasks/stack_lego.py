@@ -21,6 +21,9 @@ Success
 Alignment phase
     The loose brick is off the table within 40 mm (horizontally) and 50 mm (above flush) of
     its seat, or touching the base.
+State observation (obs_mode="state"; each slot a position and a 6-D rotation, env.py)
+    left_tcp, right_tcp, lego_base, lego_brick, target (the brick seated on the studs):
+    5 slots of 9, 45 numbers.
 """
 
 from __future__ import annotations
