@@ -17,12 +17,15 @@ from typing import ClassVar, Literal
 import mujoco
 import numpy as np
 
-from stair_bench.geometry import set_free_pose
+from stair_bench.geometry import set_free_pose, tilt_angle
 from stair_bench.robot import CONTROL_HZ, DualArm, load_platform
 from stair_bench.tasks.plan import Insertion, Segment
 
 Level = Literal["easy", "middle", "hard", "reference"]
 LEVELS: tuple[str, ...] = ("easy", "middle", "hard")
+#: A task's target (vase, base brick, safe, large bowl) counts as standing while its z axis is
+#: within this of world z: a fit inside a knocked-over or upturned target is no success.
+TARGET_TILT_TOL = np.deg2rad(10.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +95,8 @@ class Task(abc.ABC):
         """Resolve names to ids once, after compiling. Subclasses extend it, calling super()."""
         self.model = model
         self.robot = robot
+        # a part is released only when no finger of either arm touches it
+        self.all_fingers = frozenset(robot.finger_bodies["left"]) | frozenset(robot.finger_bodies["right"])
         self.body_id = {n: model.body(n).id for n in self.objects}
         self.qpos_adr = {n: free_joint_qpos(model, n) for n in self.objects}
         self._dof_adr = {n: int(model.jnt_dofadr[model.body_jntadr[b]]) for n, b in self.body_id.items()}
@@ -128,6 +133,11 @@ class Task(abc.ABC):
     def state_scalars(self, data: mujoco.MjData) -> tuple[float, ...]:
         """Values of `scalar_names` in this state."""
         return ()
+
+    def standing(self, data: mujoco.MjData, name: str) -> bool:
+        """Whether a task object stands as the task intends (its z axis within TARGET_TILT_TOL
+        of world z)."""
+        return bool(tilt_angle(data.xmat[self.body_id[name]].reshape(3, 3)) < TARGET_TILT_TOL)
 
     def object_poses(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """World pose of each task object: (7,) position [m] + quaternion (w, x, y, z)."""

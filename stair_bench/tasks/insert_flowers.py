@@ -17,7 +17,8 @@ Randomisation
     y in [-0.18, -0.12] m. The flower starts in the holder and leans to rest during reset.
 Success
     The stem's bottom is at least 30 mm below the top of the neck, its axis passes through
-    the bore, tilt < 15 deg, the flower is at rest and the right gripper has let go.
+    the bore, tilt < 15 deg, the flower is at rest, no finger of either arm touches it, and the vase
+    stands (its axis within 10 deg of vertical).
 Alignment phase
     The stem's bottom is within 25 mm (horizontally) of the neck's axis and less than 40 mm
     above the neck's top, or the flower touches the vase.
@@ -150,11 +151,12 @@ class InsertFlowers(Task):
         }
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
-        released = not (self._fingers & self._contacts.touching(data))
+        released = not (self.all_fingers & self._contacts.touching(data))
         speed = self.speed(data, "flower")
         cond = {
             "inserted": self._inserted(data),
             "upright": bool(self._tilt(data) < TILT_TOL),
+            "vase_standing": self.standing(data, "vase"),
             "released": released,
             "at_rest": speed < REST_SPEED,
         }

@@ -16,8 +16,9 @@ Randomisation
     Pen cup centre x in [0.26, 0.32] m, y in [0.14, 0.20] m; cap x in [0.28, 0.34] m,
     y in [-0.20, -0.14] m; both at any yaw. The pen leans to rest in its cup during reset.
 Success
-    The cap is on the pen: its bore around the pen's axis, >= 15 mm of overlap, axes within
-    5 deg; the right gripper has let go and the cap is at rest on the pen.
+    The cap is on the pen: the pen's end inside the bore, between 15 mm of overlap and the
+    bore's 35 mm depth, axes within 5 deg; no finger of either arm touches the cap and it is
+    at rest on the pen.
 Alignment phase
     The cap's mouth is within 25 mm (across the pen axis) and 40 mm (along it) of the pen's
     end, or the cap touches the pen.
@@ -126,9 +127,11 @@ class InsertPenCap(Task):
         return z_angle(data, self._pen, self._cap)
 
     def _overlap(self, data: mujoco.MjData) -> float:
-        """How far the pen reaches into the bore [m]; 0 unless the mouth is around the pen."""
+        """How far the pen's end reaches into the bore [m]; 0 unless the end is inside the bore:
+        the mouth around the pen's axis, below the end, and no deeper than the bore (a cap
+        beyond the pen's far end, or under a pen held above it, is coaxial but not on it)."""
         d = self._mouth_error(data)
-        if np.hypot(d[0], d[1]) > CAP_BORE or d[2] > 0:
+        if np.hypot(d[0], d[1]) > CAP_BORE or d[2] > 0 or -d[2] > CAP_DEPTH + 0.001:
             return 0.0
         return float(-d[2])
 
@@ -151,7 +154,7 @@ class InsertPenCap(Task):
         cond = {
             "overlap": overlap >= OVERLAP,
             "coaxial": bool(self._axis_angle(data) < COAXIAL_TOL),
-            "released": not (self._right & self._cap_contacts.touching(data)),
+            "released": not (self.all_fingers & self._cap_contacts.touching(data)),
             "at_rest": float(np.linalg.norm(relative)) < REST_SPEED,
         }
         return Evaluation(all(cond.values()), cond)

@@ -133,7 +133,7 @@ class StackBowls(Task):
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
         touching = self._contacts.touching(data)
-        released = not (self._fingers & touching)
+        released = not (self.all_fingers & touching)
         speed = self.speed(data, "small_bowl")
         upright = tilt_angle(data.xmat[self._large].reshape(3, 3)) < TILT_TOL_RAD
         cond = {

@@ -17,7 +17,8 @@ Randomisation
     [0.26, 0.34] m, y in [-0.38, -0.32] m, yaw +-30 deg.
 Success
     The loose brick sits flush on the base (bottom within 1 mm of the base's top, tilt < 3
-    deg, centres within 2.5 mm), at rest, and the right gripper no longer touches it.
+    deg, centres within 2.5 mm), at rest, no finger of either arm touches it, and the base stands (within
+    10 deg of upright: an upturned assembly is no success).
 Alignment phase
     The loose brick is off the table within 40 mm (horizontally) and 50 mm (above flush) of
     its seat, or touching the base.
@@ -171,9 +172,14 @@ class StackLego(Task):
         return {"grasped": self._fingers <= touching, "contact": self._base in touching, "seated": self._flush(data)}
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
-        released = not (self._fingers & self._contacts.touching(data))
+        released = not (self.all_fingers & self._contacts.touching(data))
         speed = self.speed(data, "lego_brick")
-        cond = {"seated": self._flush(data), "released": released, "at_rest": speed < REST_SPEED}
+        cond = {
+            "seated": self._flush(data),
+            "base_standing": self.standing(data, "lego_base"),
+            "released": released,
+            "at_rest": speed < REST_SPEED,
+        }
         return Evaluation(all(cond.values()), cond)
 
     def in_alignment(self, data: mujoco.MjData) -> bool:

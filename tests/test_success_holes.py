@@ -1,0 +1,91 @@
+"""Regression tests for successes that were not earned (issue 14's holes, as they are closed)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from stair_bench.tasks.base import ContactProbe
+from tests.task_helpers import settle, state_env
+
+RELEASED_TASKS = ["stack_bowls", "stack_lego", "insert_flowers", "coin_into_safe"]
+
+
+@pytest.mark.parametrize("task", RELEASED_TASKS)
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_a_part_still_touched_by_either_gripper_is_not_released(task, side, monkeypatch):
+    """Success ends released: a finger of *either* arm on the part at the goal is no success
+    (only the right arm's fingers counted before)."""
+    env = state_env(task)
+    env.reset(seed=21)
+    env.task.construct(env.data, "solved")
+    mujoco.mj_forward(env.model, env.data)
+    settle(env, 1.0)
+    assert env.task.evaluate(env.data).success
+    finger = next(iter(env.robot.finger_bodies[side]))
+    real = ContactProbe.touching
+    monkeypatch.setattr(ContactProbe, "touching", lambda self, data: real(self, data) | {finger})
+    assert not env.task.evaluate(env.data).success
+
+
+def _tip_over(env, angle: float) -> None:
+    """Turn every task object rigidly about world x through the target's centre (a knocked-over
+    or upturned assembly that keeps its fit)."""
+    from scipy.spatial.transform import Rotation
+
+    from stair_bench.geometry import body_pose
+
+    names = list(env.task.objects)
+    pivot = env.data.xpos[env.task.body_id[names[0]]].copy()
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_rotvec([angle, 0, 0]).as_matrix()
+    turn[:3, 3] = pivot - turn[:3, :3] @ pivot + [0, 0, 0.1]
+    poses = {n: body_pose(env.data, env.task.body_id[n]) for n in names}
+    for n in names:
+        env.task.place(env.data, n, turn @ poses[n])
+    env.data.qvel[:] = 0
+    mujoco.mj_forward(env.model, env.data)
+
+
+@pytest.mark.parametrize(("task", "target"), [("insert_flowers", "vase"), ("stack_lego", "lego_base"),
+                                              ("coin_into_safe", "safe"), ("stack_bowls", "large_bowl")])  # fmt: skip
+@pytest.mark.parametrize("angle", [np.pi / 2, np.pi])
+def test_a_fit_in_a_knocked_over_or_upturned_target_is_no_success(task, target, angle):
+    env = state_env(task)
+    env.reset(seed=22)
+    env.task.construct(env.data, "solved")
+    mujoco.mj_forward(env.model, env.data)
+    settle(env, 1.0)
+    assert env.task.evaluate(env.data).success
+    _tip_over(env, angle)
+    evaluation = env.task.evaluate(env.data)
+    assert not evaluation.success, evaluation.conditions
+    assert not env.task.standing(env.data, target)
+
+
+@pytest.mark.parametrize(("case", "offset"), [("beyond the far end", -0.005), ("beyond the far end", -0.05),
+                                              ("under a pen held above", None)])  # fmt: skip
+def test_a_coaxial_cap_that_is_not_on_the_pen_is_no_success(case, offset):
+    """The overlap test had no lower bound: any coaxial cap whose mouth lay below the pen's end
+    passed, also one past the pen's other end, or standing under a pen held above it."""
+    from stair_bench.geometry import pose_matrix
+    from stair_bench.tasks.insert_pen_cap import CAP_LEN, PEN_LEN
+
+    env = state_env("insert_pen_cap")
+    env.reset(seed=23)
+    if offset is not None:  # both lying along world y on the table, the cap past the pen's bottom
+        lying = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]  # z axis along -y
+        pen = pose_matrix([0.30, 0.05, 0.006], lying)
+        env.task.place(env.data, "pen", pen)
+        env.task.place(env.data, "cap", pose_matrix(pen[:3, 3] + pen[:3, 2] * offset, lying))
+    else:  # the cap standing mouth down, the pen upright 20 mm above it
+        cap = pose_matrix([0.30, -0.17, 0.0], [1, 0, 0, 0])
+        env.task.place(env.data, "cap", cap)
+        env.task.place(env.data, "pen", pose_matrix([0.30, -0.17, CAP_LEN + 0.02], [1, 0, 0, 0]))
+    env.data.qvel[:] = 0
+    mujoco.mj_forward(env.model, env.data)
+    assert env.task._axis_angle(env.data) < 1e-6  # coaxial, as the old test wanted
+    evaluation = env.task.evaluate(env.data)
+    assert not evaluation.success and not evaluation.conditions["overlap"], (case, evaluation.conditions)
+    assert PEN_LEN > 0.1
