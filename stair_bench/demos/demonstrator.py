@@ -51,9 +51,13 @@ class Demo:
         return len(self.frames["actions"])
 
 
-@functools.cache
 def demo_env(task: str, images: bool, image_size: int, cameras: tuple[str, ...] = CAMERAS) -> StairBenchEnv:
     """One env per (task, observation kind) per process: building one costs ~0.5 s."""
+    return _demo_env(task, bool(images), int(image_size), tuple(cameras))
+
+
+@functools.cache
+def _demo_env(task: str, images: bool, image_size: int, cameras: tuple[str, ...]) -> StairBenchEnv:
     # every demo records the privileged state (the state track's observation) beside its images
     return StairBenchEnv(task, obs_mode="rgb+state" if images else "state", image_size=image_size, cameras=cameras)
 
