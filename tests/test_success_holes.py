@@ -89,3 +89,44 @@ def test_a_coaxial_cap_that_is_not_on_the_pen_is_no_success(case, offset):
     evaluation = env.task.evaluate(env.data)
     assert not evaluation.success and not evaluation.conditions["overlap"], (case, evaluation.conditions)
     assert PEN_LEN > 0.1
+
+
+def flail(task: str, seed: int, per_step: bool, steps: int | None = None) -> dict:
+    """Uniform random joint targets, a fresh one every step (`per_step`) or held for a second:
+    a policy that knows nothing. Returns the first success (None if none), the conditions ever
+    met and any physics error."""
+    from stair_bench.env import StairBenchEnv
+
+    env = StairBenchEnv(task, obs_mode="state", terminate_on_success=False)
+    env.reset(seed=2 * 10**8 + seed)  # neither a generator nor an evaluation seed
+    rng = np.random.default_rng(seed)
+    lo, hi = env.robot.ctrl_low, env.robot.ctrl_high
+    target, out = rng.uniform(lo, hi), {"success_at": None, "physics_error": None}
+    for step in range(steps or env.task.max_episode_steps):
+        if per_step or step % 30 == 0:
+            target = rng.uniform(lo, hi)
+        _, _, terminated, _, info = env.step(target.astype(np.float32))
+        if info["is_success"]:
+            out["success_at"] = step
+            break
+        if terminated:
+            out["physics_error"] = info.get("physics_error")
+            break
+    env.close()
+    return out
+
+
+@pytest.mark.parametrize("task", ["stack_bowls", "stack_lego", "insert_flowers", "insert_pen_cap", "coin_into_safe",
+                                  "open_lock"])  # fmt: skip
+@pytest.mark.parametrize("per_step", [True, False])
+def test_flailing_arms_never_succeed(task, per_step):
+    assert flail(task, seed=1, per_step=per_step, steps=240)["success_at"] is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["stack_bowls", "stack_lego", "insert_flowers", "insert_pen_cap", "coin_into_safe",
+                                  "open_lock"])  # fmt: skip
+@pytest.mark.parametrize("per_step", [True, False])
+def test_flailing_arms_never_succeed_over_20_seeds_and_the_full_horizon(task, per_step):
+    wins = [s for s in range(20) if flail(task, seed=100 + s, per_step=per_step)["success_at"] is not None]
+    assert wins == [], f"{task}: unearned successes on seeds {wins}"
