@@ -386,3 +386,38 @@ def test_training_noise_comes_from_the_runs_generator_and_is_checkpointed(tmp_pa
     run = train_mod.train("baseline", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     assert isinstance(state["noise"], torch.Tensor) and state["noise"].dtype == torch.uint8
+
+
+def test_eval_with_no_trials_fails_before_touching_results(tmp_path, data_dir, capsys):
+    run = train_mod.train("bc", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    (run / "results.json").write_text('{"kept": true}')
+    for n in ("0", "-3"):
+        assert main(["eval", str(run), "--trials", n, "--device", "cpu"]) == 2
+        assert "--trials and --workers must be >= 1" in capsys.readouterr().err
+    assert json.loads((run / "results.json").read_text()) == {"kept": True}
+
+
+def test_non_finite_demo_data_or_loss_stops_training_in_one_line(tmp_path, data_dir, capsys, monkeypatch):
+    import shutil
+
+    import h5py
+
+    from stair_bench.harness.data import ensure_data
+
+    (good,) = ensure_data(TASKS, "fluent", PROFILES["smoke"], data_dir / "smoke")
+    capsys.readouterr()
+    bad_dir = tmp_path / "bad"
+    (bad_dir / "smoke" / "stack_bowls").mkdir(parents=True)
+    shutil.copy(good, bad_dir / "smoke" / "stack_bowls" / "fluent.h5")
+    with h5py.File(bad_dir / "smoke" / "stack_bowls" / "fluent.h5", "a") as f:
+        f["data/demo_0/actions"][5, 3] = np.nan
+    argv = ["train", "--policy", "bc", "--tasks", *TASKS, "--out", str(tmp_path / "runs"), "--device", "cpu"]
+    assert main([*argv, "--data-dir", str(bad_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "demo_0 has non-finite values in ['actions']" in err
+    from stair_bench.policy.models import BCPolicy
+
+    monkeypatch.setattr(BCPolicy, "loss", lambda self, batch: self.head[0].weight.sum() * float("nan"))
+    assert main([*argv, "--data-dir", str(data_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "the training loss became nan at step 1" in err

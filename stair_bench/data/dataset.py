@@ -75,6 +75,14 @@ class DemoDataset(torch.utils.data.Dataset):
                                 )
                             state = np.pad(state, ((0, 0), (0, 9 * state_slots - state.shape[1])))
                         keep["obs/state"] = state
+                    bad = [
+                        k for k in ("actions", "obs/qpos", "obs/state") if k in keep and not np.isfinite(keep[k]).all()
+                    ]
+                    if bad:
+                        raise ConfigError(
+                            f"{path}: {f.names[di]} has non-finite values in {bad}; the file is damaged: "
+                            "regenerate it with `stair-bench generate`"
+                        )
                     keep["key_weight"] = critical_window(d["key_moment"], key_window).astype(np.float32)
                     if in_memory:
                         keep.update({f"obs/{c}": f.array(di, f"obs/{c}") for c in cams})

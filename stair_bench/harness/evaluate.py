@@ -162,6 +162,8 @@ def evaluate(
     _, spec, step, _ = load_run(checkpoint, device)
     profile = spec.profile
     trials = profile.trials if trials is None else trials
+    if trials < 1 or workers < 1:  # checked before anything is written: results.json stays as it was
+        raise ConfigError(f"--trials and --workers must be >= 1, got {trials} and {workers}")
     run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
     if execution not in EXECUTIONS:
         raise ConfigError(f"--execution must be one of {list(EXECUTIONS)}, got {execution!r}")

@@ -87,6 +87,11 @@ def train(
             for group in opt.param_groups:
                 group["lr"] = learning_rate(step, prof.steps, prof.lr)
             loss = model.loss(batch)
+            if not torch.isfinite(loss):  # stop before the step: the checkpoint keeps the last good state
+                raise ConfigError(
+                    f"{run}: the training loss became {loss.item()} at step {step + 1}; the last checkpoint is "
+                    "kept: check the data and the preset (a curation method's weights, the learning rate)"
+                )
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
