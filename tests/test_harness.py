@@ -419,5 +419,5 @@ def test_non_finite_demo_data_or_loss_stops_training_in_one_line(tmp_path, data_
 
     monkeypatch.setattr(BCPolicy, "loss", lambda self, batch: self.head[0].weight.sum() * float("nan"))
     assert main([*argv, "--data-dir", str(data_dir)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "the training loss became nan at step 1" in err
+    last = capsys.readouterr().err.strip().splitlines()[-1]  # after the closed progress bar
+    assert last.startswith("stair-bench: error: ") and "at step 1: the training loss became nan" in last

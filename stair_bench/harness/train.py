@@ -79,34 +79,45 @@ def train(
         with open(run / "log.jsonl", "a") as log:
             log.write(json.dumps({"step": step, **logged}) + "\n")
     bar = tqdm(total=prof.steps, initial=step, desc=f"train {policy} on {data}", disable=not progress)
-    with open(run / "log.jsonl", "a") as log:
-        t0, n0 = time.perf_counter(), step
-        while step < prof.steps:
-            model.on_step(step, prof.steps)
-            batch = {k: v.to(dev) for k, v in batches.next().items()}
-            for group in opt.param_groups:
-                group["lr"] = learning_rate(step, prof.steps, prof.lr)
-            loss = model.loss(batch)
-            if not torch.isfinite(loss):  # stop before the step: the checkpoint keeps the last good state
-                raise ConfigError(
-                    f"{run}: the training loss became {loss.item()} at step {step + 1}; the last checkpoint is "
-                    "kept: check the data and the preset (a curation method's weights, the learning rate)"
+    try:
+        with open(run / "log.jsonl", "a") as log:
+            t0, n0 = time.perf_counter(), step
+            while step < prof.steps:
+                model.on_step(step, prof.steps)
+                batch = {k: v.to(dev) for k, v in batches.next().items()}
+                loss = train_step(
+                    model, opt, batch, learning_rate(step, prof.steps, prof.lr), f"{run} at step {step + 1}"
                 )
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
-            step += 1
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.4f}")
-            if step % 10 == 0 or step == prof.steps:
-                rate = (step - n0) * prof.batch_size / max(time.perf_counter() - t0, 1e-9)
-                log.write(json.dumps({"step": step, "loss": loss.item(), "samples_per_s": rate}) + "\n")
-                log.flush()
-            if step % prof.checkpoint_every == 0 or step == prof.steps:
-                _save(ckpt, model, opt, batches, step, config)
-    bar.close()
+                step += 1
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.4f}")
+                if step % 10 == 0 or step == prof.steps:
+                    rate = (step - n0) * prof.batch_size / max(time.perf_counter() - t0, 1e-9)
+                    log.write(json.dumps({"step": step, "loss": loss, "samples_per_s": rate}) + "\n")
+                    log.flush()
+                if step % prof.checkpoint_every == 0 or step == prof.steps:
+                    _save(ckpt, model, opt, batches, step, config)
+    finally:
+        bar.close()
     return run
+
+
+def train_step(model, opt, batch: dict[str, torch.Tensor], lr: float, where: str) -> float:
+    """One optimiser step (gradients clipped at norm 1); returns the loss. A non-finite loss
+    stops training before the step, so the last checkpoint keeps the last good state."""
+    for group in opt.param_groups:
+        group["lr"] = lr
+    loss = model.loss(batch)
+    if not torch.isfinite(loss):
+        raise ConfigError(
+            f"{where}: the training loss became {loss.item()}; the last checkpoint is kept: check the data "
+            "and the preset (a curation method's weights, the learning rate)"
+        )
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    return loss.item()
 
 
 def _save(path: Path, model, opt, batches, step: int, config: dict) -> None:
