@@ -29,13 +29,14 @@ import mujoco
 import numpy as np
 
 from stair_bench.errors import ConfigError, DisplayError, ShapeError, StairBenchError
+from stair_bench.geometry import POSE_SLOT, pose_slot
 from stair_bench.rendering import CameraRig
 from stair_bench.robot import ARM_SIDES, CAMERAS, CONTROL_HZ, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
 from stair_bench.tasks import Evaluation, Task, get_task
 
 ObsMode = Literal["rgb", "state", "rgb+state"]
 OBS_MODES = ("rgb", "state", "rgb+state")
-STATE_SLOT = 9  # position (3) + a rotation's first two columns (6)
+STATE_SLOT = POSE_SLOT  # position (3) + a rotation's first two columns (6)
 NO_DISPLAY = (
     "no display found (DISPLAY is unset): the interactive viewer needs a desktop session. "
     "Use render_mode='rgb_array' or `stair-bench video` to record a clip instead."
@@ -251,12 +252,6 @@ class StairBenchEnv(gym.Env):
             "tcp_pos": self.data.site_xpos[self._tcp_sites].copy(),
             "object_poses": self.task.object_poses(self.data),
         }
-
-
-def pose_slot(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    """A pose as 9 numbers: position, then the rotation's first two columns (continuous, unlike
-    quaternions or Euler angles, so a network can regress and compare them)."""
-    return np.concatenate([pos, rot[:, 0], rot[:, 1]])
 
 
 def launch_viewer(model: mujoco.MjModel, data: mujoco.MjData):

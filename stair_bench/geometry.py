@@ -11,6 +11,8 @@ import math
 import mujoco
 import numpy as np
 
+POSE_SLOT = 9  # numbers per pose in the state track: a position (3) and a rotation's first two columns (6)
+
 
 def pose_matrix(pos, quat) -> np.ndarray:
     """(4, 4) homogeneous transform from a position and a (w, x, y, z) quaternion."""
@@ -102,3 +104,10 @@ def yaw_matrix(a: float) -> np.ndarray:
 def yaw_quat(yaw: float) -> np.ndarray:
     """Quaternion (w, x, y, z) of a rotation by `yaw` [rad] about world z."""
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def pose_slot(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """A pose as POSE_SLOT numbers: position, then the rotation's first two columns (the
+    continuous 6-D rotation of Zhou et al. 2019: unlike quaternions or Euler angles a network
+    can regress and compare it)."""
+    return np.concatenate([pos, rot[:, 0], rot[:, 1]])

@@ -46,10 +46,11 @@ def _convert(tp: Any, value: Any) -> tuple[bool, Any]:
     if tp is int:
         return isinstance(value, int) and not isinstance(value, bool), value
     if tp is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool), float(value)
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        return ok, float(value) if ok else value
     if tp is str:
         return isinstance(value, str), value
-    return True, value
+    raise ConfigError(f"a config field of type {tp} cannot be read from TOML; use bool, int, float, str or a tuple")
 
 
 def parse_table(cls: type[T], table: Any, where: str, name: str) -> T:

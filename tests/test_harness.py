@@ -339,7 +339,7 @@ def test_eval_and_probe_read_the_run_not_todays_tables(tmp_path, data_dir, monke
 
     run = train_mod.train("baseline", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
     config = json.loads((run / "config.json").read_text())
-    assert config["profile"] == dataclasses.asdict(PROFILES["smoke"])
+    assert config["profile"] == json.loads(json.dumps(dataclasses.asdict(PROFILES["smoke"])))
     assert config["task_index"]["stack_bowls"] == 0 and len(config["task_index"]) == 6
     assert config["policy"]["resample"] == {
         "enabled": False,
@@ -352,9 +352,16 @@ def test_eval_and_probe_read_the_run_not_todays_tables(tmp_path, data_dir, monke
     assert (f["task"], f["style"], f["episodes"], f["config"]["image_size"]) == ("stack_bowls", "fluent", 1, 32)
     before = json.loads(evaluate(run, trials=1, device="cpu", progress=False).read_text())
     probed = probe(run, frames=4)
-    # today's tables change under the run: another image size and horizon, another task order
+    # today's tables change under the run: another image size and horizon, another task order,
+    # another default of the model's sampler
     monkeypatch.setitem(PROFILES, "smoke", dataclasses.replace(PROFILES["smoke"], image_size=16, max_steps=3))
     monkeypatch.setattr(run_mod, "task_index", lambda: {"stack_bowls": 5})
+    from stair_bench.policy.base import ModelConfig
+
+    defaults = list(ModelConfig.__init__.__defaults__)
+    defaults[[f.name for f in dataclasses.fields(ModelConfig)].index("flow_steps")] = 2
+    monkeypatch.setattr(ModelConfig.__init__, "__defaults__", tuple(defaults))
+    assert ModelConfig().flow_steps == 2
     after = json.loads(evaluate(run, trials=1, device="cpu", progress=False).read_text())
     assert after["trials"] == before["trials"] and after["config_hash"] == before["config_hash"]
     assert probe(run, frames=4) == probed
@@ -421,3 +428,41 @@ def test_non_finite_demo_data_or_loss_stops_training_in_one_line(tmp_path, data_
     assert main([*argv, "--data-dir", str(data_dir)]) == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]  # after the closed progress bar
     assert last.startswith("stair-bench: error: ") and "at step 1: the training loss became nan" in last
+
+
+def test_a_checkpoint_resumed_on_another_device_or_incomplete_fails_in_one_line(tmp_path, data_dir, capsys):
+    run = train_mod.train("baseline", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    argv = ["train", "--policy", "baseline", "--tasks", *TASKS, "--out", str(tmp_path), "--device", "cpu"]
+    argv += ["--data-dir", str(data_dir)]
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    for change, message in [({"noise_device": "cuda"}, "trained on cuda, resumed on cpu: resume with --device cuda"),
+                            ({"noise": None}, "a checkpoint without ['noise'] cannot be resumed")]:  # fmt: skip
+        broken = {k: v for k, v in {**state, **change}.items() if v is not None}
+        broken["step"] = 10  # not finished: train resumes it
+        torch.save(broken, run / "checkpoint.pt")
+        capsys.readouterr()
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert message in err, err
+
+
+def test_a_training_on_several_image_track_tasks_fits_its_statistics(data_dir):
+    """Newer files record states of each task's own width; the image track must not stack them."""
+    from stair_bench.data.dataset import DemoDataset
+    from stair_bench.harness.data import ensure_data, training_chunks
+
+    files = ensure_data(["stack_bowls", "open_lock"], "fluent", PROFILES["smoke"], data_dir / "smoke")
+    stats = training_chunks([DemoDataset(f, horizon=8, cameras=[]) for f in files], 8)
+    assert "state" not in stats and stats["chunks"].shape[1:] == (8, 14)
+    padded = training_chunks([DemoDataset(f, horizon=8, cameras=[], state_slots=8) for f in files], 8)
+    assert padded["state"].shape[1] == 72
+
+
+def test_a_user_policy_keeps_its_own_batch_keys_on_either_track():
+    from stair_bench.policy.base import ModelConfig, Policy
+
+    class Clips(Policy):
+        batch_keys = (*Policy.batch_keys, "clip")
+
+    assert Clips(ModelConfig()).batch_keys == ("images", "qpos", "actions", "action_mask", "clip")
+    assert Clips(ModelConfig(observation="state")).batch_keys == ("state", "qpos", "actions", "action_mask", "clip")

@@ -73,8 +73,8 @@ def test_no_module_imports_a_layer_above_its_own():
     assert not upward, "\n".join(upward)
 
 
-def test_there_are_no_import_cycles():
-    g = graph()
+def find_cycles(g: dict[str, set[str]]) -> list[str]:
+    """Every back edge of a depth-first walk, as the cycle it closes."""
     cycles, state = [], {}
 
     def visit(node: str, stack: list[str]) -> None:
@@ -89,6 +89,11 @@ def test_there_are_no_import_cycles():
     for node in sorted(g):
         if node not in state:
             visit(node, [node])
+    return cycles
+
+
+def test_there_are_no_import_cycles():
+    cycles = find_cycles(graph())
     assert not cycles, "\n".join(cycles)
 
 
@@ -98,6 +103,8 @@ def test_the_checker_sees_lazy_imports_and_cycles(tmp_path):
     src.write_text("def f():\n    from stair_bench.harness.train import train\n")
     assert "stair_bench.harness.train" in imports(src)
     assert layer("stair_bench.harness.train") > layer("stair_bench.data.store")
+    assert find_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a -> b -> c -> a"]
+    assert find_cycles({"a": {"b"}, "b": set(), "c": {"a", "b"}}) == []
 
 
 def test_no_policy_kind_is_named_outside_policy():

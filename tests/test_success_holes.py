@@ -70,7 +70,7 @@ def test_a_coaxial_cap_that_is_not_on_the_pen_is_no_success(case, offset):
     """The overlap test had no lower bound: any coaxial cap whose mouth lay below the pen's end
     passed, also one past the pen's other end, or standing under a pen held above it."""
     from stair_bench.geometry import pose_matrix
-    from stair_bench.tasks.insert_pen_cap import CAP_LEN, PEN_LEN
+    from stair_bench.tasks.insert_pen_cap import CAP_LEN
 
     env = state_env("insert_pen_cap")
     env.reset(seed=23)
@@ -88,7 +88,6 @@ def test_a_coaxial_cap_that_is_not_on_the_pen_is_no_success(case, offset):
     assert env.task._axis_angle(env.data) < 1e-6  # coaxial, as the old test wanted
     evaluation = env.task.evaluate(env.data)
     assert not evaluation.success and not evaluation.conditions["overlap"], (case, evaluation.conditions)
-    assert PEN_LEN > 0.1
 
 
 def flail(task: str, seed: int, per_step: bool, steps: int | None = None) -> dict:

@@ -1,7 +1,7 @@
 """A torch Dataset over demo files: what the policies train on.
 
-Sample t of a demo gives the observation at t (images, proprioception and, in files that have
-it, the privileged `state`), the action chunk t..t+H-1 (padded with the
+Sample t of a demo gives the observation at t (images, proprioception and, on the state
+track, the privileged `state`), the action chunk t..t+H-1 (padded with the
 demo's last action, with a mask), the video clip at t + offsets (clamped to the demo), and
 the frame's phase and key-moment weight (1 inside paper Eq. 2's critical window of radius
 `key_window` frames around the key moments, else 0; Eq. 2's w_t = 1 + (lambda - 1) * it).
@@ -25,6 +25,7 @@ import torch
 from stair_bench.data.reader import DemoFile
 from stair_bench.data.resample import ResampleConfig, critical_window
 from stair_bench.errors import ConfigError
+from stair_bench.geometry import POSE_SLOT
 
 
 class DemoDataset(torch.utils.data.Dataset):
@@ -41,7 +42,8 @@ class DemoDataset(torch.utils.data.Dataset):
     ) -> None:
         """`cameras`: the image streams items carry (None: all the file has; []: none, the
         state track); `episodes`: the first so many demos of each file (None: all);
-        `state_slots`: zero-pad `state` to so many slots of 9 (one size across tasks)."""
+        `state_slots`: items carry the privileged `state`, zero-padded to so many slots of 9
+        (one size across tasks; None: no state, the image track)."""
         paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
         if horizon < 1:
             raise ConfigError(f"horizon must be >= 1, got {horizon}")
@@ -66,18 +68,16 @@ class DemoDataset(torch.utils.data.Dataset):
                 for di in range(len(f) if episodes is None else min(episodes, len(f))):
                     d = f.demo(di, images=False)
                     keep = {k: d[k] for k in ("actions", "phase", "key_moment", "obs/qpos", "obs/gripper_width")}
-                    if "obs/state" in d:  # the privileged state (state track), in every newer file
+                    if state_slots is not None:  # the state track: the privileged state, one width
+                        if "obs/state" not in d:
+                            raise ConfigError(f"{path}: no privileged state (an older file): regenerate it")
                         state = d["obs/state"]
-                        if state_slots is not None:
-                            if state.shape[1] > 9 * state_slots:
-                                raise ConfigError(
-                                    f"{path}: states of {state.shape[1]} numbers exceed {state_slots} slots"
-                                )
-                            state = np.pad(state, ((0, 0), (0, 9 * state_slots - state.shape[1])))
-                        keep["obs/state"] = state
-                    bad = [
-                        k for k in ("actions", "obs/qpos", "obs/state") if k in keep and not np.isfinite(keep[k]).all()
-                    ]
+                        width = POSE_SLOT * state_slots
+                        if state.shape[1] > width:
+                            raise ConfigError(f"{path}: {state.shape[1]} state numbers exceed {state_slots} slots")
+                        keep["obs/state"] = np.pad(state, ((0, 0), (0, width - state.shape[1])))
+                    numeric = [k for k in ("actions", "obs/qpos", "obs/state") if k in keep]
+                    bad = [k for k in numeric if not np.isfinite(keep[k]).all()]
                     if bad:
                         raise ConfigError(
                             f"{path}: {f.names[di]} has non-finite values in {bad}; the file is damaged: "

@@ -26,14 +26,21 @@ from stair_bench.harness.run import RunSpec
 
 def _files(spec: RunSpec, data_dir: str | Path | None, demos: str | Path | None) -> dict[str, Path]:
     """The run's training files, or with `demos` (a `generate --out` folder) its held-out ones."""
-    from stair_bench.demos.generate import output_path
+    from stair_bench.data.reader import DemoFile, check_header, recorded_header
+    from stair_bench.demos.generate import generator_header, output_path
+    from stair_bench.robot import CAMERAS
 
     recorded = {f["task"]: Path(f["path"]) for f in spec.data_files}
+    obs = spec.observation
+    cams = "" if tuple(obs["cameras"]) == CAMERAS else f" --cameras {','.join(obs['cameras'])}"
     out = {}
     for task in spec.tasks:
         if demos is not None:
             path = output_path(demos, task, spec.data)
-            hint = f"write them with `stair-bench generate --style {spec.data} --seed 500 --out {demos}`"
+            hint = (
+                f"write them with `stair-bench generate --task {task} --style {spec.data} --seed 500 "
+                f"--image-size {obs['image_size']}{cams} --out {demos}`"
+            )
         else:
             path = recorded.get(task)
             if (path is None or not path.exists()) and data_dir is not None:
@@ -41,6 +48,10 @@ def _files(spec: RunSpec, data_dir: str | Path | None, demos: str | Path | None)
             hint = "pass --data-dir (the `train --data-dir`)"
         if path is None or not path.exists():
             raise ConfigError(f"no {spec.data} demos of {task} at {path or '(not recorded)'}: {hint}")
+        with DemoFile(path) as f:  # what the run needs of them (any seed: held-out demos differ there)
+            seed = int(recorded_header(f.file, ("config",))["config"]["seed"])
+            want = generator_header(task, spec.data, seed, True, obs["image_size"], tuple(obs["cameras"]))
+            check_header(f.file, path, want, f"regenerate them: {hint}")
         out[task] = path
     return out
 

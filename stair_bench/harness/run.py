@@ -20,6 +20,7 @@ from stair_bench.errors import ConfigError
 from stair_bench.harness.config import Profile, profile_from_dict
 from stair_bench.policy.base import ModelConfig
 from stair_bench.policy.registry import Preset, parse_preset
+from stair_bench.tables import parse_table
 
 #: Bumped when what a config means changes (the fields, or how a model reads them).
 CONFIG_FORMAT = 2
@@ -42,9 +43,13 @@ class RunSpec:
     seed: int
     data_files: tuple[dict[str, Any], ...] = ()  # see harness.data.describe_files
     encoder: str = ""  # the policy's `describe()`
+    model: ModelConfig | None = None  # as recorded; None: from the profile (a new run)
+    recorded_hash: str = ""  # the hash the run was written with (a read run keeps it)
 
     @property
     def model_config(self) -> ModelConfig:
+        if self.model is not None:
+            return self.model
         return ModelConfig(n_tasks=len(self.task_index), observation=self.profile.obs_mode, **self.profile.model)
 
     @property
@@ -68,7 +73,7 @@ class RunSpec:
 
     @property
     def hash(self) -> str:
-        return config_hash(self.to_json())
+        return self.recorded_hash or config_hash(self.to_json())
 
     @property
     def folder(self) -> str:
@@ -83,17 +88,27 @@ class RunSpec:
                 f"{config.get('format', 1) if isinstance(config, dict) else '?'}, this one reads {CONFIG_FORMAT}); "
                 "retrain the run, or evaluate it with the version that wrote it"
             )
-        policy = config["policy"]
-        return cls(
-            preset=parse_preset(policy, policy["name"], where),
-            data=config["data"],
-            tasks=tuple(config["tasks"]),
-            profile=profile_from_dict(config["profile"], where),
-            task_index=dict(config["task_index"]),
-            seed=int(config["seed"]),
-            data_files=tuple(config.get("data_files", ())),
-            encoder=config.get("encoder", ""),
-        )
+        try:
+            policy = config["policy"]
+            return cls(
+                preset=parse_preset(policy, policy["name"], where),
+                data=config["data"],
+                tasks=tuple(config["tasks"]),
+                profile=profile_from_dict(config["profile"], where),
+                task_index=dict(config["task_index"]),
+                seed=int(config["seed"]),
+                data_files=tuple(config.get("data_files", ())),
+                encoder=config.get("encoder", ""),
+                # the model as it was built, not as today's defaults would build it
+                model=parse_table(ModelConfig, config["model"], where, "model"),
+                recorded_hash=config_hash(config),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            if isinstance(e, ConfigError):
+                raise
+            raise ConfigError(
+                f"{where}: an incomplete or damaged run config ({type(e).__name__}: {e}); retrain"
+            ) from None
 
 
 def config_hash(config: dict[str, Any]) -> str:

@@ -68,6 +68,14 @@ def train(
     fresh = not ckpt.exists()
     if not fresh:
         state = read_checkpoint(ckpt, dev)
+        missing = [k for k in ("optimizer", "batches", "torch_rng", "noise", "noise_device") if k not in state]
+        if missing:
+            raise ConfigError(f"{ckpt}: a checkpoint without {missing} cannot be resumed; delete it to retrain")
+        if state["noise_device"] != dev.type:  # generator states differ in kind between devices
+            raise ConfigError(
+                f"{ckpt}: trained on {state['noise_device']}, resumed on {dev.type}: resume with "
+                f"--device {state['noise_device']} (its noise generator lives there)"
+            )
         restore_model(model, state, ckpt)
         opt.load_state_dict(state["optimizer"])
         batches.restore(state["batches"])
@@ -129,6 +137,7 @@ def _save(path: Path, model, opt, batches, step: int, config: dict) -> None:
             "batches": batches.state(),
             "torch_rng": torch.get_rng_state(),
             "noise": model.noise.get_state(),
+            "noise_device": model.noise.device.type,
             "step": step,
             "config": config,
         },

@@ -97,7 +97,8 @@ class Policy(nn.Module):
         self.options = self.config_class() if options is None else options
         self.noise: torch.Generator | None = None
         # the observation a batch carries depends on the track
-        self.batch_keys = ("state" if cfg.observation == "state" else "images", *Policy.batch_keys[1:])
+        if cfg.observation == "state":
+            self.batch_keys = tuple("state" if k == "images" else k for k in type(self).batch_keys)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The training loss of a batch (a scalar)."""

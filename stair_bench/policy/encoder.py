@@ -15,6 +15,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from stair_bench.geometry import POSE_SLOT
+
 
 def conv_block(c_in: int, c_out: int, stride: int = 2) -> nn.Sequential:
     return nn.Sequential(
@@ -82,7 +84,7 @@ class ObservationEncoder(nn.Module):
         return self.norm(torch.cat(tokens, dim=1))
 
 
-SLOT = 9  # numbers per state slot: a position and a 6-D rotation (env.STATE_SLOT)
+SLOT = POSE_SLOT  # numbers per state slot: a position and a 6-D rotation
 
 
 def pad_state(state: torch.Tensor, slots: int) -> torch.Tensor:
@@ -119,7 +121,9 @@ class StateEncoder(nn.Module):
     def fit(self, states: torch.Tensor) -> None:
         flat = pad_state(states.reshape(-1, states.shape[-1]), self.slots)
         self.mean.copy_(flat.mean(0))
-        self.std.copy_(flat.std(0).clamp(min=1e-3))  # padding stays 0: (0 - 0) / 1e-3
+        # a number constant in the data (a task's padding, an idle arm) gets std 1e-3: its input
+        # stays constant for the tasks that hold it so, and a millimetre of drift is 1 std
+        self.std.copy_(flat.std(0).clamp(min=1e-3))
 
     def forward(self, batch: dict[str, torch.Tensor], proprio: torch.Tensor) -> torch.Tensor:
         x = ((pad_state(batch["state"], self.slots) - self.mean) / self.std).view(-1, self.slots, SLOT)

@@ -38,10 +38,16 @@ def policy_class(model: str, where: str = "preset") -> type[Policy]:
         module, _, name = model.partition(":")
         try:
             cls = getattr(importlib.import_module(module), name)
-        except (ImportError, AttributeError, ValueError) as e:
-            raise ConfigError(f"{where}: cannot load model {model!r} ({e}); write 'package.module:Class'") from None
+        except Exception as e:  # a user's module may fail in any way on import
+            problem = f"{type(e).__name__}: {e}"
+            raise ConfigError(
+                f"{where}: cannot load model {model!r} ({problem}); write 'package.module:Class'"
+            ) from None
         if not (isinstance(cls, type) and issubclass(cls, Policy)):
             raise ConfigError(f"{where}: model {model!r} is not a subclass of stair_bench.policy.base.Policy")
+        config = getattr(cls, "config_class", None)
+        if not (isinstance(config, type) and issubclass(config, PolicyConfig) and dataclasses.is_dataclass(config)):
+            raise ConfigError(f"{where}: {model}.config_class must be a dataclass subclassing PolicyConfig")
         return cls
     kinds = builtin_policies()
     if model not in kinds:
