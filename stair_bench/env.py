@@ -148,7 +148,7 @@ class StairBenchEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)  # also clears the warning counters
-        self.physics_error: str | None = None
+        self.physics_error = None
         self.data.qpos[self.robot.qpos_adr] = self.robot.home_ctrl
         self.data.ctrl[self._act] = self.robot.home_ctrl
         self.task.initialize_episode(self.data, self.np_random)

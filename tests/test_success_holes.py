@@ -12,17 +12,23 @@ from tests.task_helpers import settle, state_env
 RELEASED_TASKS = ["stack_bowls", "stack_lego", "insert_flowers", "coin_into_safe"]
 
 
+def solved(task: str, seed: int):
+    """The task's env in its constructed solved state, settled for a second (a success)."""
+    env = state_env(task)
+    env.reset(seed=seed)
+    env.task.construct(env.data, "solved")
+    mujoco.mj_forward(env.model, env.data)
+    settle(env, 1.0)
+    assert env.task.evaluate(env.data).success
+    return env
+
+
 @pytest.mark.parametrize("task", RELEASED_TASKS)
 @pytest.mark.parametrize("side", ["left", "right"])
 def test_a_part_still_touched_by_either_gripper_is_not_released(task, side, monkeypatch):
     """Success ends released: a finger of *either* arm on the part at the goal is no success
     (only the right arm's fingers counted before)."""
-    env = state_env(task)
-    env.reset(seed=21)
-    env.task.construct(env.data, "solved")
-    mujoco.mj_forward(env.model, env.data)
-    settle(env, 1.0)
-    assert env.task.evaluate(env.data).success
+    env = solved(task, seed=21)
     finger = next(iter(env.robot.finger_bodies[side]))
     real = ContactProbe.touching
     monkeypatch.setattr(ContactProbe, "touching", lambda self, data: real(self, data) | {finger})
@@ -52,12 +58,7 @@ def _tip_over(env, angle: float) -> None:
                                               ("coin_into_safe", "safe"), ("stack_bowls", "large_bowl")])  # fmt: skip
 @pytest.mark.parametrize("angle", [np.pi / 2, np.pi])
 def test_a_fit_in_a_knocked_over_or_upturned_target_is_no_success(task, target, angle):
-    env = state_env(task)
-    env.reset(seed=22)
-    env.task.construct(env.data, "solved")
-    mujoco.mj_forward(env.model, env.data)
-    settle(env, 1.0)
-    assert env.task.evaluate(env.data).success
+    env = solved(task, seed=22)
     _tip_over(env, angle)
     evaluation = env.task.evaluate(env.data)
     assert not evaluation.success, evaluation.conditions

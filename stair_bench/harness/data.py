@@ -32,17 +32,17 @@ def ensure_data(tasks: Sequence[str], style: str, profile: Profile, out: Path, p
     (task, style, seed, image size) with the profile's cameras; otherwise a one-line error, never
     training on other data."""
     obs = profile.observation
+    cameras = tuple(obs["cameras"])
     paths = []
     for task in tasks:
         path = output_path(out, task, style)
-        cameras = tuple(obs["cameras"])
         header = generator_header(task, style, image_size=obs["image_size"], cameras=cameras)
         fix = f"delete it to regenerate it, or pass another --data-dir than {out.parent}"
         count = 0
         if path.exists():
             with DemoFile(path) as f:
                 check_header(f.file, path, header, fix)
-                missing = [c for c in obs["cameras"] if c not in f.cameras]
+                missing = [c for c in cameras if c not in f.cameras]
                 if missing:
                     raise ConfigError(f"{path} has no {missing} images (it has {f.cameras}); {fix}")
                 if obs["mode"] == "state" and len(f) and "state" not in f.groups[0]["obs"]:

@@ -84,14 +84,11 @@ class ObservationEncoder(nn.Module):
         return self.norm(torch.cat(tokens, dim=1))
 
 
-SLOT = POSE_SLOT  # numbers per state slot: a position and a 6-D rotation
-
-
 def pad_state(state: torch.Tensor, slots: int) -> torch.Tensor:
     """(B, 9 k) states of a task with k slots -> (B, 9 slots), zero-padded."""
-    width = SLOT * slots
+    width = POSE_SLOT * slots
     if state.shape[-1] > width:
-        raise ValueError(f"a state of {state.shape[-1]} numbers does not fit {slots} slots of {SLOT}")
+        raise ValueError(f"a state of {state.shape[-1]} numbers does not fit {slots} slots of {POSE_SLOT}")
     return torch.nn.functional.pad(state.float(), (0, width - state.shape[-1]))
 
 
@@ -104,10 +101,10 @@ class StateEncoder(nn.Module):
     def __init__(self, slots: int = 8, n_tasks: int = 8, proprio_dim: int = 14, dim: int = 128) -> None:
         super().__init__()
         self.slots = slots
-        self.register_buffer("mean", torch.zeros(slots * SLOT))
-        self.register_buffer("std", torch.ones(slots * SLOT))
+        self.register_buffer("mean", torch.zeros(slots * POSE_SLOT))
+        self.register_buffer("std", torch.ones(slots * POSE_SLOT))
         self.slot_mlps = nn.ModuleList(
-            nn.Sequential(nn.Linear(SLOT, dim), nn.SiLU(), nn.Linear(dim, dim)) for _ in range(slots)
+            nn.Sequential(nn.Linear(POSE_SLOT, dim), nn.SiLU(), nn.Linear(dim, dim)) for _ in range(slots)
         )
         self.proprio = nn.Sequential(nn.Linear(proprio_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.instruction = nn.Embedding(n_tasks, dim)
@@ -126,7 +123,7 @@ class StateEncoder(nn.Module):
         self.std.copy_(flat.std(0).clamp(min=1e-3))
 
     def forward(self, batch: dict[str, torch.Tensor], proprio: torch.Tensor) -> torch.Tensor:
-        x = ((pad_state(batch["state"], self.slots) - self.mean) / self.std).view(-1, self.slots, SLOT)
+        x = ((pad_state(batch["state"], self.slots) - self.mean) / self.std).view(-1, self.slots, POSE_SLOT)
         tokens = [mlp(x[:, i]) for i, mlp in enumerate(self.slot_mlps)]
         tokens += [self.proprio(proprio), self.instruction(batch["task"])]
         return self.norm(torch.stack(tokens, dim=1))
