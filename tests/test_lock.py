@@ -62,3 +62,75 @@ def test_inserted_key_turned_opens_the_lock():
     assert env.task.evaluate(env.data).success
     settle(env, 1.0)  # the cylinder springs back; the shackle stays open
     assert env.task.evaluate(env.data).success
+
+
+def _hammer(env, seconds: float, seed: int, force: float, torque: float) -> bool:
+    """Random blows to the lock's body (a fresh force and torque every control step: a few g on
+    its 0.4 kg), as a flailing arm deals them; True if the task ever reported success. The
+    shackle must stay short of open: only a turned cylinder lets its foot past the cam."""
+    rng = np.random.default_rng(seed)
+    lock = env.model.body("lock").id
+    ever, rise = False, 0.0
+    try:
+        for _ in range(round(seconds * 30)):
+            env.data.xfrc_applied[lock, :3] = rng.normal(0, force, 3)
+            env.data.xfrc_applied[lock, 3:] = rng.normal(0, torque, 3)
+            env.step(env.data.ctrl[env.robot.actuator_ids].astype(np.float32))
+            ever |= bool(env.task.evaluate(env.data).success)
+            rise = max(rise, env.task.mechanism(env.data)["shackle"])
+    finally:
+        env.data.xfrc_applied[:] = 0
+    assert rise < 0.008, f"blows lifted the shackle {rise * 1000:.1f} mm"  # seen: <= 3.5 mm
+    return ever
+
+
+def test_blows_to_the_lock_never_open_it_without_the_key():
+    for seed in range(3):
+        env = _lock_env()
+        assert not _hammer(env, 2.0, seed, force=5.0, torque=0.1), seed
+
+
+def test_blows_to_a_lock_with_the_key_in_but_not_turned_never_open_it():
+    for seed in range(3):
+        env = _lock_env("key_in_not_turned")
+        settle(env, 0.3)
+        assert not _hammer(env, 2.0, seed, force=5.0, torque=0.1), seed
+
+
+def test_a_shackle_driven_past_its_stop_counts_as_forced():
+    env = _lock_env("solved")
+    assert env.task.evaluate(env.data).success
+    env.data.qpos[env.model.jnt_qposadr[env.model.joint("lock_shackle").id]] = 0.02
+    mujoco.mj_forward(env.model, env.data)
+    ev = env.task.evaluate(env.data)
+    assert ev.conditions["shackle_open"] and not ev.conditions["not_forced"] and not ev.success
+
+
+def test_an_open_shackle_without_the_key_in_the_keyway_is_no_success():
+    env = _lock_env("solved")
+    key = env.model.body("key").id
+    adr = env.model.jnt_qposadr[env.model.body_jntadr[key]]
+    env.data.qpos[adr + 2] += 0.03  # the key lifted out of the keyway, the shackle still up
+    mujoco.mj_forward(env.model, env.data)
+    ev = env.task.evaluate(env.data)
+    assert ev.conditions["shackle_open"] and not ev.conditions["key_in"] and not ev.success
+
+
+def test_the_cam_frees_the_shackle_only_past_about_45_degrees():
+    """A slowly growing torque turns an inserted key's cylinder; the shackle must stay down
+    until the cam is out of its way (the spec's ~45 deg), not a third of the turn."""
+    env = _lock_env("key_in_not_turned")
+    settle(env, 0.3)
+    dof = env.model.jnt_dofadr[env.model.joint("lock_cylinder").id]
+    released = None
+    try:
+        for k in range(300):
+            env.data.qfrc_applied[dof] = 0.0005 + k * 5e-5
+            env.step(env.data.ctrl[env.robot.actuator_ids].astype(np.float32))
+            m = env.task.mechanism(env.data)
+            if m["shackle"] > 0.002:
+                released = np.rad2deg(m["cylinder"])
+                break
+    finally:
+        env.data.qfrc_applied[:] = 0
+    assert released is not None and 40 <= released <= 55, released

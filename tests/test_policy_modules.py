@@ -237,3 +237,41 @@ def test_every_builtin_policy_builds_and_steps_at_the_profile_size(profile):
         loss.backward()
         assert torch.isfinite(loss)
         assert policy.act(batch).shape == (2, cfg.horizon, 14)
+
+
+def test_the_state_encoder_gives_the_head_a_relation_between_slots():
+    """Alignment is relational: the chunk to learn is the gap between two slots' positions.
+    A BC head on the state encoder's tokens must fit it (per-slot tokens alone left that to
+    the layers after them, and at a small width they did not find it)."""
+    from stair_bench.policy.encoder import StateEncoder
+
+    torch.manual_seed(0)
+    enc = StateEncoder(slots=3, n_tasks=1, dim=32)
+    head = torch.nn.Linear(enc.n_tokens * 32, 3)
+    state = torch.randn(512, 27)
+    enc.fit(state)
+    target = state[:, 9:12] - state[:, 18:21]  # slot 1's position relative to slot 2's
+    opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=3e-3)
+    batch = {"state": state, "task": torch.zeros(512, dtype=torch.long)}
+    for _ in range(300):
+        loss = (head(enc(batch, torch.zeros(512, 14)).flatten(1)) - target).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.05 * target.var().item()
+
+
+def test_a_number_constant_in_the_data_is_not_blown_up_by_its_tiny_std():
+    """An idle arm's TCP is constant in a task's demos; in closed loop it drifts by a
+    millimetre. That must stay a small input, not tens of standard deviations."""
+    from stair_bench.policy.encoder import StateEncoder
+    from stair_bench.policy.models import QPOS_STD_FLOOR, Normalizer
+
+    enc = StateEncoder(slots=1, n_tasks=1, dim=8)
+    state = torch.randn(100, 9)
+    state[:, 0] = 0.3  # constant in the data
+    enc.fit(state)
+    drifted = ((torch.tensor([0.301]) - enc.mean[0]) / enc.std[0]).abs().item()
+    assert drifted <= 0.1 + 1e-6
+    qnorm = Normalizer(14, QPOS_STD_FLOOR).fit(torch.zeros(100, 14))
+    assert qnorm(torch.full((1, 14), 1e-3)).abs().max().item() <= 0.1 + 1e-6

@@ -123,14 +123,9 @@ def test_flailing_arms_never_succeed(task, per_step):
     assert flail(task, seed=1, per_step=per_step, steps=240)["success_at"] is None
 
 
-# Measured 2026-12-16: flailing opens the lock on 7/20 seeds (per-step targets) and 3/20 (held):
-# its mechanism does not yet hold against abuse (issue 14). Strict: the mark must go when it does.
-LOCK_OPENS = pytest.mark.xfail(strict=True, reason="flailing arms open the lock without the key (issue 14)")
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["stack_bowls", "stack_lego", "insert_flowers", "insert_pen_cap", "coin_into_safe",
-                                  pytest.param("open_lock", marks=LOCK_OPENS)])  # fmt: skip
+                                  "open_lock"])  # fmt: skip
 @pytest.mark.parametrize("per_step", [True, False])
 def test_flailing_arms_never_succeed_over_20_seeds_and_the_full_horizon(task, per_step):
     wins = [s for s in range(20) if flail(task, seed=100 + s, per_step=per_step)["success_at"] is not None]

@@ -92,11 +92,21 @@ def pad_state(state: torch.Tensor, slots: int) -> torch.Tensor:
     return torch.nn.functional.pad(state.float(), (0, width - state.shape[-1]))
 
 
+STATE_STD_FLOOR = 1e-2  # metres, radians and rotation-matrix entries: a centimetre of drift is 1 std
+
+
 class StateEncoder(nn.Module):
     """The privileged state (the env's `state`: slots of 9 numbers, padded to `slots`) +
     proprioception + a task id -> one token per slot (an MLP per slot position: its meaning is
-    the task's, which the instruction token names), one for the joints, one for the task.
-    States are standardised per number with statistics fitted on the training data (`fit`)."""
+    the task's, which the instruction token names), one for the joints, one for the task, and
+    one *scene* token: an MLP over every slot and the joints together.
+
+    The scene token is there because alignment is relational (the cap's pose relative to the
+    pen, the TCP's relative to the bowl): per-slot tokens leave every relation to the layers
+    after them, and at the state profile's width those did not find them (a plain MLP on the
+    concatenated state succeeded on 20/20 stack_bowls seeds where the per-slot encoder alone
+    gave 0/20). States are standardised per number with statistics fitted on the training
+    data (`fit`)."""
 
     def __init__(self, slots: int = 8, n_tasks: int = 8, proprio_dim: int = 14, dim: int = 128) -> None:
         super().__init__()
@@ -107,25 +117,30 @@ class StateEncoder(nn.Module):
             nn.Sequential(nn.Linear(POSE_SLOT, dim), nn.SiLU(), nn.Linear(dim, dim)) for _ in range(slots)
         )
         self.proprio = nn.Sequential(nn.Linear(proprio_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        width = slots * POSE_SLOT + proprio_dim
+        self.scene = nn.Sequential(
+            nn.Linear(width, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, dim)
+        )
         self.instruction = nn.Embedding(n_tasks, dim)
         self.norm = nn.LayerNorm(dim)
         self.dim = dim
 
     @property
     def n_tokens(self) -> int:
-        return self.slots + 2
+        return self.slots + 3
 
     def fit(self, states: torch.Tensor) -> None:
         flat = pad_state(states.reshape(-1, states.shape[-1]), self.slots)
         self.mean.copy_(flat.mean(0))
-        # a number constant in the data (a task's padding, an idle arm) gets std 1e-3: its input
-        # stays constant for the tasks that hold it so, and a millimetre of drift is 1 std
-        self.std.copy_(flat.std(0).clamp(min=1e-3))
+        # a number constant in the data (a task's padding, an idle arm) gets the floor's std: its
+        # input stays constant for the tasks that hold it so, and a centimetre of drift is 1 std
+        self.std.copy_(flat.std(0).clamp(min=STATE_STD_FLOOR))
 
     def forward(self, batch: dict[str, torch.Tensor], proprio: torch.Tensor) -> torch.Tensor:
         x = ((pad_state(batch["state"], self.slots) - self.mean) / self.std).view(-1, self.slots, POSE_SLOT)
         tokens = [mlp(x[:, i]) for i, mlp in enumerate(self.slot_mlps)]
-        tokens += [self.proprio(proprio), self.instruction(batch["task"])]
+        scene = self.scene(torch.cat([x.flatten(1), proprio], dim=-1))
+        tokens += [self.proprio(proprio), scene, self.instruction(batch["task"])]
         return self.norm(torch.stack(tokens, dim=1))
 
 

@@ -4,7 +4,7 @@
   conditioning tokens learned through the action loss only; DiT action expert by flow
   matching on action chunks. `resample` is the same model trained with paper Eq. 2's weights.
 * `BCPolicy` (bc): an independent, simpler policy for the paper's Part A claim: its own CNN,
-  mean-pooled tokens, an MLP that regresses the whole chunk.
+  an MLP on the flattened tokens that regresses the whole chunk.
 
 Batches are DemoDataset items collated: images (B, cams, H, W, 3) uint8, qpos (B, 14),
 actions (B, H, 14), action_mask (B, H), task (B,) task index, optional weight (B,).
@@ -27,15 +27,16 @@ class Normalizer(nn.Module):
     """Per-dimension standardisation of qpos and actions, fitted on the training data and
     saved with the model (buffers)."""
 
-    def __init__(self, dim: int = 14) -> None:
+    def __init__(self, dim: int = 14, floor: float = 1e-3) -> None:
         super().__init__()
+        self.floor = floor  # the smallest std: a number constant in the data is not blown up
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
 
     def fit(self, x: torch.Tensor) -> Normalizer:
         flat = x.reshape(-1, x.shape[-1]).float()
         self.mean.copy_(flat.mean(0))
-        self.std.copy_(flat.std(0).clamp(min=1e-3))
+        self.std.copy_(flat.std(0).clamp(min=self.floor))
         return self
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -90,6 +91,9 @@ def observation_encoder(cfg: ModelConfig) -> str:
     return "observation: CNN + GroupNorm per camera, from scratch"
 
 
+QPOS_STD_FLOOR = 1e-2  # rad: an idle arm's joints (constant in a task's demos) drift a little in closed loop
+
+
 class ChunkPolicy(Policy):
     def __init__(self, cfg: ModelConfig, options: PolicyConfig | None = None) -> None:
         super().__init__(cfg, options)
@@ -97,7 +101,7 @@ class ChunkPolicy(Policy):
         self.query = QFormer(cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
         self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.dim, cfg.expert_layers, cfg.heads)
         self.flow = FlowMatching(steps=cfg.flow_steps)
-        self.qpos_norm = Normalizer(cfg.action_dim)
+        self.qpos_norm = Normalizer(cfg.action_dim, QPOS_STD_FLOOR)
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
 
     def describe(self) -> str:
@@ -122,10 +126,13 @@ class BCPolicy(Policy):
     def __init__(self, cfg: ModelConfig, options: PolicyConfig | None = None) -> None:
         super().__init__(cfg, options)
         self.encoder = make_encoder(cfg)
+        hidden = 4 * cfg.dim
         self.head = nn.Sequential(
-            nn.Linear(cfg.dim, 4 * cfg.dim), nn.SiLU(), nn.Linear(4 * cfg.dim, cfg.horizon * cfg.action_dim)
-        )
-        self.qpos_norm = Normalizer(cfg.action_dim)
+            nn.Linear(self.encoder.n_tokens * cfg.dim, hidden), nn.SiLU(),
+            nn.Linear(hidden, hidden), nn.SiLU(),
+            nn.Linear(hidden, cfg.horizon * cfg.action_dim),
+        )  # fmt: skip
+        self.qpos_norm = Normalizer(cfg.action_dim, QPOS_STD_FLOOR)
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
 
     def describe(self) -> str:
@@ -133,7 +140,7 @@ class BCPolicy(Policy):
 
     def _predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.encoder(batch, self.qpos_norm(batch["qpos"]))
-        return self.head(tokens.mean(dim=1)).view(-1, self.cfg.horizon, self.cfg.action_dim)
+        return self.head(tokens.flatten(1)).view(-1, self.cfg.horizon, self.cfg.action_dim)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         err = (self._predict(batch) - self.action_norm.encode(batch["actions"], batch["qpos"])).pow(2).mean(dim=-1)

@@ -29,7 +29,7 @@ from torch import nn
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
 from stair_bench.policy.base import Budget, ModelConfig, Policy, PolicyConfig, TrainingData
 from stair_bench.policy.encoder import make_encoder
-from stair_bench.policy.models import ActionCodec, Normalizer, observation_encoder, weighted_mean
+from stair_bench.policy.models import QPOS_STD_FLOOR, ActionCodec, Normalizer, observation_encoder, weighted_mean
 from stair_bench.policy.query import QFormer
 
 
@@ -141,7 +141,7 @@ class StairPolicy(Policy):
         self.condition_mlp = nn.Sequential(nn.Linear(cfg.dim, cfg.dim), nn.SiLU(), nn.Linear(cfg.dim, cfg.dim))
         self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.dim, cfg.expert_layers, cfg.heads)
         self.flow = FlowMatching(steps=cfg.flow_steps)
-        self.qpos_norm = Normalizer(cfg.action_dim)
+        self.qpos_norm = Normalizer(cfg.action_dim, QPOS_STD_FLOOR)
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
         self.lambda_dyn = self.options.lambda_dyn
         self.stage = 1

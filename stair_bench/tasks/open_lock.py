@@ -11,7 +11,7 @@ The mechanism (joints and contacts, no flags)
       body, so the cylinder cannot turn until the key's tip pushes the pin >= 2.5 mm down
       (a fully inserted 27 mm blade pushes it 4 mm).
     * Shackle: a spring-loaded slide; a cam on the cylinder sits over the shackle's foot and
-      holds it down until the cylinder has turned out of the way (~45 deg).
+      holds it down until the cylinder has turned out of the way (~48 deg, measured).
     The lock's outer shell and its mechanism live in separate collision groups, so the key
     meets only the keyhole plate, keyway and pin, while the fingers meet the shell.
 Objects
@@ -25,7 +25,11 @@ Randomisation
     Lock x in [0.26, 0.30] m, y in [-0.10, -0.04] m, yaw +-15 deg; key stand x in [0.26, 0.31]
     m, y in [-0.37, -0.31] m, yaw +-20 deg. The key settles in its stand during reset.
 Success
-    The shackle has risen >= 8 mm out of the body (only the mechanism can let it).
+    The shackle has risen >= 8 mm out of the body with the key in the lock (the blade's tip
+    within 3 mm of the keyway's axis and >= 10 mm below the plate), and no mechanism joint
+    beyond its range. Without the key the shackle can only rise when a blow
+    drives a contact through (MuJoCo's limits and contacts are soft): random arms that smash the
+    lock did so on 7 of 20 seeds, with the pin, cylinder or shackle far outside their ranges.
 Alignment phase
     The blade's tip is within 20 mm (horizontally) of the keyhole and less than 20 mm above
     it, or the key is inside the lock (touching its mechanism).
@@ -69,6 +73,12 @@ BOW = (0.003, 0.010, 0.012)  # half sizes: thickness, width, height (a plastic-c
 PIN_TOP = 0.020
 UNLOCK_DEPTH = 0.0025
 SHACKLE_OPEN = 0.008
+FOOT_HALF_Y = 0.005  # the shackle's foot, across the cam's path: wide enough that the cam frees it at ~45 deg
+KEY_IN_RADIUS, KEY_IN_DEPTH = 0.003, 0.010  # the blade's tip: off the keyway's axis, below the plate
+# Stiff joint limits (MuJoCo's default 0.02 s lets a 10 g shackle on its spring sink 2 mm past its stop)
+MECHANISM_LIMIT = [0.004, 1.0]
+# name: (low, high, slack): each mechanism joint's range and how far past it counts as forced
+MECHANISM_RANGES = {"pin": (0.0, 0.005, 0.0005), "cylinder": (0.0, np.pi / 2, 0.05), "shackle": (0.0, 0.012, 0.0005)}
 LOCK_X, LOCK_Y = (0.26, 0.30), (-0.10, -0.04)
 STAND_X, STAND_Y = (0.26, 0.31), (-0.37, -0.31)
 STAND_FLOOR, STAND_TOP = 0.003, 0.018
@@ -162,6 +172,7 @@ class OpenLock(Task):
             damping=0.0005,
             frictionloss=0.0005,
             armature=1e-5,
+            solref_limit=MECHANISM_LIMIT,
         )
         dark = (0.08, 0.08, 0.08, 1.0)
         part = Part(spec, cyl, "lock_cylinder", LOCK_BRASS, steel)
@@ -196,6 +207,7 @@ class OpenLock(Task):
             stiffness=10.0,
             springref=-0.001,
             damping=0.05,
+            solref_limit=MECHANISM_LIMIT,
         )
         part = Part(spec, pin, "lock_pin", LOCK_BRASS, steel)
         geoms = [
@@ -215,12 +227,13 @@ class OpenLock(Task):
             stiffness=30.0,
             springref=0.02,
             damping=0.2,
+            solref_limit=MECHANISM_LIMIT,
         )
         part = Part(spec, shackle, "lock_shackle", METAL, steel)
         for x in (-0.018, -0.002):
             part.cylinder(0.003, 0.0125, pos=(x, 0, BODY_TOP + 0.0125))
         part.box((0.011, 0.003, 0.003), pos=(-0.010, 0, BODY_TOP + 0.028))
-        foot = part.box((0.00325, 0.002, 0.0015), pos=(0.00125, 0, 0.0265), visual=False)
+        foot = part.box((0.00325, FOOT_HALF_Y, 0.0015), pos=(0.00125, 0, 0.0265), visual=False)
         _set_groups([foot], MECHANISM)
         part.finish()
 
@@ -297,10 +310,27 @@ class OpenLock(Task):
             "open": m["shackle"] >= SHACKLE_OPEN,
         }
 
+    def key_in(self, data: mujoco.MjData) -> bool:
+        """The key's blade is down the keyway (its tip on the keyway's axis, >= 10 mm deep).
+        The hand that lets go of a turned key lifts it a few millimetres as the fingers open,
+        while the shackle springs: the blade is still well inside."""
+        d = self._tip_error(data)
+        return bool(np.hypot(d[0], d[1]) <= KEY_IN_RADIUS and d[2] <= -KEY_IN_DEPTH)
+
+    def forced(self, data: mujoco.MjData) -> bool:
+        """A mechanism joint is beyond its range: a blow pushed a contact through (the lock was
+        smashed, not opened). MuJoCo's limits are soft, so a hard enough hit violates them."""
+        m = self.mechanism(data)
+        return any(not lo - slack <= m[name] <= hi + slack for name, (lo, hi, slack) in MECHANISM_RANGES.items())
+
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
         m = self.mechanism(data)
-        cond = {"shackle_open": m["shackle"] >= SHACKLE_OPEN, "cylinder_turned": m["cylinder"] >= np.deg2rad(40)}
-        return Evaluation(cond["shackle_open"], cond)
+        cond = {
+            "shackle_open": m["shackle"] >= SHACKLE_OPEN,
+            "key_in": self.key_in(data),
+            "not_forced": not self.forced(data),
+        }
+        return Evaluation(all(cond.values()), cond)
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._key_contacts.touching(data) & (self._mechanism | {self._lock}):
