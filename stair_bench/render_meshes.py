@@ -16,10 +16,12 @@ keyed by the model's Menagerie tree id and the settings below.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import pathlib
+import warnings
 
 import mujoco
 import numpy as np
@@ -177,12 +179,25 @@ def _save(lean: LeanArm, path: pathlib.Path) -> None:
         arrays[f"collision/{i}/size"] = fit.size
         arrays[f"collision/{i}/pos"] = fit.pos
         arrays[f"collision/{i}/quat"] = fit.quat
+    arrays["checksum"] = np.array(_checksum(arrays))
     with open(path, "wb") as f:
         np.savez_compressed(f, **arrays)
 
 
+def _checksum(arrays) -> str:
+    """sha256 over every array's name, dtype, shape and bytes (the entry's own content)."""
+    h = hashlib.sha256()
+    for key in sorted(k for k in arrays if k != "checksum"):
+        a = np.asarray(arrays[key])
+        h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def _load(path: pathlib.Path) -> LeanArm:
     with np.load(path) as z:
+        if "checksum" not in z.files or str(z["checksum"]) != _checksum({k: z[k] for k in z.files}):
+            raise ValueError(f"{path}: its content does not match its checksum")
         names = sorted({k.split("/")[1] for k in z.files if k.startswith("link/")})
         links = {n: LinkMesh(z[f"link/{n}/vert"], z[f"link/{n}/face"], z[f"link/{n}/texcoord"]) for n in names}
         count = len({k.split("/")[1] for k in z.files if k.startswith("collision/")})
@@ -204,14 +219,23 @@ def _load(path: pathlib.Path) -> LeanArm:
 
 def lean_arm(full_spec: mujoco.MjSpec, model_id: str, faces_per_link: int = FACES_PER_LINK) -> LeanArm:
     """The cached lean arm for this Menagerie model, built from `full_spec` on first use."""
-    path = cache_dir() / "render_meshes" / f"piper-{_cache_key(model_id, faces_per_link)}.npz"
+    try:
+        path = cache_dir() / "render_meshes" / f"piper-{_cache_key(model_id, faces_per_link)}.npz"
+    except OSError as e:  # the cache folder cannot be made: build in memory
+        warnings.warn(f"no render-mesh cache ({e}); set STAIR_BENCH_CACHE to a writable folder", stacklevel=2)
+        return build_lean_arm(full_spec.copy().compile(), faces_per_link)
     if path.is_file():
         try:
             return _load(path)
-        except (OSError, ValueError, KeyError):
-            path.unlink(missing_ok=True)  # a damaged cache entry is rebuilt, never trusted
+        except (OSError, ValueError, KeyError):  # damaged or altered: rebuilt, never trusted
+            with contextlib.suppress(OSError):
+                path.unlink()
     lean = build_lean_arm(full_spec.copy().compile(), faces_per_link)
-    atomic_write(path, lambda tmp: _save(lean, tmp))
+    try:
+        atomic_write(path, lambda tmp: _save(lean, tmp))
+    except OSError as e:  # a read-only or full cache: work from memory, rebuild next time
+        warnings.warn(f"render-mesh cache not written ({e}); set STAIR_BENCH_CACHE to a writable folder",
+                      stacklevel=2)  # fmt: skip
     return lean
 
 

@@ -19,15 +19,19 @@ file in `<style>.h5.parts/`, written under a temporary name and renamed into pla
 `<style>.h5` is a small index of external links to them, itself rewritten by rename after
 every demo. Any moment's `<style>.h5` is therefore a valid file holding every finished demo.
 When the run completes, the demos are copied into one self-contained file (renamed over the
-index) and the parts are removed.
+index) and the parts are removed; a writer that finds a packed file beside its parts (killed
+in between) drops the parts. Temporary files of failed writes are removed, then or at the next
+start. One writer at a time: `generate` holds the output's lock (`stair_bench/locks.py`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import zlib
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -47,16 +51,19 @@ def parts_dir(path: Path) -> Path:
     return path.with_name(path.name + ".parts")
 
 
-def _atomic_h5(path: Path):
-    """An h5py.File written at a temporary name; `_commit` renames it into place."""
+@contextlib.contextmanager
+def _atomic_h5(path: Path) -> Iterator[h5py.File]:
+    """An h5py.File written at a temporary name and renamed onto `path` when the block ends;
+    a failure (a full disk, an error) removes the temporary file and leaves `path` as it was."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    return tmp, h5py.File(tmp, "w")
-
-
-def _commit(tmp: Path, path: Path) -> None:
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with h5py.File(tmp, "w") as f:
+            yield f
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _write_images(group: h5py.Group, key: str, frames: np.ndarray) -> None:
@@ -113,9 +120,18 @@ class DemoWriter:
         self.attempts = 0
         self.failed_seeds: list[int] = []
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._remove_temporaries()
         if self.path.exists():
             self._resume()
         self._adopt_parts()
+
+    def _remove_temporaries(self) -> None:
+        """Temporary files of earlier writers of this output (killed, or out of disk): the
+        caller holds the output's lock, so none of them is being written."""
+        for folder in (self.path.parent, self.parts):
+            if folder.is_dir():
+                for tmp in folder.glob(f".{self.path.name}.*.tmp" if folder == self.path.parent else ".*.tmp"):
+                    tmp.unlink(missing_ok=True)
 
     # --- resuming ------------------------------------------------------------------------------
     def _resume(self) -> None:
@@ -129,6 +145,8 @@ class DemoWriter:
             links = [(f["data"].get(n, getlink=True), n) for n in names]
         if packed:  # a finished file: it becomes one part if more demos are appended
             self._packed = True
+            if self.parts.exists():  # killed between the pack's rename and the parts' removal
+                shutil.rmtree(self.parts)
             self.links = [(f"{self.parts.name}/packed.h5", f"/data/{n}") for n in names]
         else:
             self.links = [(link.filename, link.path) for link, _ in links]
@@ -163,6 +181,10 @@ class DemoWriter:
     def count(self) -> int:
         return len(self.links)
 
+    def kept(self) -> str:
+        """What an interrupted run leaves (for its error line)."""
+        return f"the {self.count} demos finished are kept in {self.path}"
+
     def _unpack(self) -> None:
         """Before the first change to a finished file: it becomes a part, linked from an index."""
         self.parts.mkdir(exist_ok=True)
@@ -183,12 +205,10 @@ class DemoWriter:
         i = self.count
         self._unpack()
         part = self.parts / f"demo_{i}.h5"
-        tmp, f = _atomic_h5(part)
-        with f:
+        with _atomic_h5(part) as f:
             write_demo_group(f.create_group(f"data/demo_{i}"), demo)
             run = {"attempts": attempts, "failed_seeds": failed_seeds, "next_index": demo.index + 1}
             f.attrs["run"] = json.dumps(run)
-        _commit(tmp, part)
         self.attempts += attempts
         self.failed_seeds += failed_seeds
         self.next_index = demo.index + 1
@@ -205,24 +225,20 @@ class DemoWriter:
         f.attrs["episodes"] = self.count
 
     def _write_index(self) -> None:
-        tmp, f = _atomic_h5(self.path)
-        with f:
+        with _atomic_h5(self.path) as f:
             self._attrs(f)
             data = f.create_group("data")
             for i, (file, group) in enumerate(self.links):
                 data[f"demo_{i}"] = h5py.ExternalLink(file, group)
-        _commit(tmp, self.path)
 
     def finish(self) -> None:
         """Copy every demo into one self-contained file (renamed over the index); drop the parts."""
         if not self.parts.exists():
             return
-        tmp, f = _atomic_h5(self.path)
-        with f:
+        with _atomic_h5(self.path) as f:
             self._attrs(f)
             data = f.create_group("data")
             for i, (file, group) in enumerate(self.links):
                 with h5py.File(self.path.parent / file, "r") as src:
                     src.copy(src[group], data, name=f"demo_{i}")
-        _commit(tmp, self.path)
-        shutil.rmtree(self.parts)
+        shutil.rmtree(self.parts)  # a kill before this: the next writer finds the packed file and drops them

@@ -4,15 +4,15 @@ Seeds: demo slot i first tries env seed `seed + i`; a failed attempt k retries w
 `seed + i + k * SEED_STRIDE`. A slot is a function of (task, style, seed, i) alone, so the file's
 content does not depend on `--workers` or on where an interrupted run was resumed. Every
 attempt and every failed seed is counted in the file; a slot whose `MAX_ATTEMPTS` seeds all
-fail is reported and skipped, never silently dropped.
+fail is reported and skipped, never silently dropped; `MAX_FAILED_SLOTS` such slots in a row
+stop the run with the reason. One writer per file (its lock); a dead worker stops the run in
+one line, every finished demo kept.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import h5py
@@ -22,10 +22,18 @@ import numpy as np
 from stair_bench.data.store import DemoWriter
 from stair_bench.demos.demonstrator import Demo, record
 from stair_bench.demos.styles import get_style
+from stair_bench.errors import StairBenchError
+from stair_bench.locks import exclusive
 from stair_bench.robot import CAMERAS
+from stair_bench.workers import cap_workers, results
 
 SEED_STRIDE = 1_000_000
 MAX_ATTEMPTS = 4
+MAX_FAILED_SLOTS = 5  # slots in a row whose every seed failed: the demonstrator is broken here, stop
+
+
+class DemonstratorError(StairBenchError):
+    """The scripted demonstrator fails slot after slot: something is wrong with the scene."""
 
 
 def episode_seed(seed: int, index: int, attempt: int) -> int:
@@ -98,16 +106,6 @@ def generator_header(
     return header
 
 
-def _results(jobs: list[tuple], workers: int) -> Iterator[tuple[int, Demo | None, int, list[int]]]:
-    if workers <= 1:
-        for job in jobs:
-            yield _slot(job)
-        return
-    # spawn: a forked child would inherit the parent's GL and MuJoCo state.
-    with mp.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap(_slot, jobs, chunksize=1)
-
-
 def generate(
     task: str,
     style: str,
@@ -121,7 +119,6 @@ def generate(
     cameras: tuple[str, ...] = CAMERAS,
 ) -> Path:
     """Write (or complete) `out/<task>/<style>.h5` with `episodes` successful demos."""
-    from tqdm import tqdm
 
     path = output_path(out, task, style)
     cameras = tuple(cameras)
@@ -131,27 +128,44 @@ def generate(
 
         raise ConfigError(f"cameras must be some of {list(CAMERAS)}, got {list(cameras)}")
     header = generator_header(task, style, seed, images, image_size, cameras)
-    writer = DemoWriter(path, header, extra={"versions": versions()})
+    with exclusive(path, "stair-bench generate"):
+        writer = DemoWriter(path, header, extra={"versions": versions()})
+        _fill(writer, episodes, (task, style, seed, images, image_size, cameras), workers, progress)
+        writer.finish()
+    return path
+
+
+def _fill(writer: DemoWriter, episodes: int, job: tuple, workers: int, progress: bool) -> None:
+    """Run slots until `writer` holds `episodes` demos; a kill keeps every finished one."""
+    from tqdm import tqdm
+
+    task, style = job[:2]
     bar = tqdm(total=episodes, initial=min(writer.count, episodes), desc=f"{task} {style}", disable=not progress)
+    failed_in_a_row = 0
     try:
         while writer.count < episodes:
             need = episodes - writer.count
-            jobs = [
-                (task, style, seed, i, images, image_size, cameras)
-                for i in range(writer.next_index, writer.next_index + need)
-            ]
-            for index, demo, attempts, failed in _results(jobs, workers):
+            jobs = [(*job[:3], i, *job[3:]) for i in range(writer.next_index, writer.next_index + need)]
+            n = cap_workers(workers, len(jobs), "generate") if workers > 1 else 1
+            for _, (index, demo, attempts, failed) in results(_slot, jobs, n, "generate", writer.kept):
                 if demo is None:
                     writer.skip(index, attempts, failed)
                     tqdm.write(f"{task} {style}: slot {index} failed all {attempts} seeds {failed}; skipped")
+                    failed_in_a_row += 1
+                    if failed_in_a_row >= MAX_FAILED_SLOTS:
+                        raise DemonstratorError(
+                            f"{task} {style}: {failed_in_a_row} slots in a row failed all their seeds (the last: "
+                            f"{failed}), so the demonstrator cannot do this task here; {writer.count} demos are kept "
+                            f"in {writer.path}. Check the task's scene (a damaged render-mesh cache: "
+                            "`stair-bench cache --clear`) and `stair-bench video --task` one seed to see why"
+                        )
                 else:
                     writer.append(demo, attempts, failed)
+                    failed_in_a_row = 0
                     bar.update(1)
                 bar.set_postfix(attempts=writer.attempts, failed=len(writer.failed_seeds))
     except KeyboardInterrupt:
         bar.close()
-        print(f"interrupted: {writer.count} demos kept in {path}; run the same command again to continue")
+        print(f"interrupted: {writer.count} demos kept in {writer.path}; run the same command again to continue")
         raise
     bar.close()
-    writer.finish()
-    return path

@@ -25,6 +25,9 @@ from stair_bench.env import StairBenchEnv
 from stair_bench.errors import ConfigError
 from stair_bench.harness.checkpoint import load_run
 from stair_bench.harness.config import Profile
+from stair_bench.locks import exclusive
+from stair_bench.paths import atomic_write
+from stair_bench.workers import cap_workers, results
 
 EVAL_SEED_BASE = 1_000_000_000
 
@@ -152,36 +155,71 @@ def evaluate(
     execution: str = "receding",
 ) -> Path:
     """Roll out a checkpoint on every task it was trained on; writes results.json beside it.
-    `workers` processes share the trials (the results do not depend on how many)."""
-    import multiprocessing as mp
-
-    from tqdm import tqdm
-
-    from stair_bench import __version__
-
+    `workers` processes share the trials (the results do not depend on how many). Each
+    finished trial goes to the run's trials journal at once, so a killed eval keeps its trials
+    and the same command continues; results.json is replaced only when every trial is in."""
     _, spec, step, _ = load_run(checkpoint, device)
-    profile = spec.profile
-    trials = profile.trials if trials is None else trials
+    trials = spec.profile.trials if trials is None else trials
     if trials < 1 or workers < 1:  # checked before anything is written: results.json stays as it was
         raise ConfigError(f"--trials and --workers must be >= 1, got {trials} and {workers}")
     run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
     if execution not in EXECUTIONS:
         raise ConfigError(f"--execution must be one of {list(EXECUTIONS)}, got {execution!r}")
     jobs = [(str(checkpoint), device, t, s, video, execution) for t in spec.tasks for s in eval_seeds(trials)]
-    results = []
-    with tqdm(total=len(jobs), desc="eval", disable=not progress) as bar:
-        if workers <= 1:
-            stream = map(_trial, jobs)
-        else:  # spawn: a forked child would inherit the parent's GL and torch state
-            pool = mp.get_context("spawn").Pool(workers, initializer=torch.set_num_threads, initargs=(1,))
-            stream = pool.imap(_trial, jobs)
-        for r in stream:
-            results.append(r)
+    with exclusive(run, "stair-bench eval"):
+        results = _run_trials(jobs, run / JOURNAL, {"config_hash": spec.hash, "step": step, "execution": execution},
+                              workers, progress)  # fmt: skip
+        path = _write_results(run, spec, step, execution, results)
+    return path
+
+
+JOURNAL = "trials.jsonl"  # each finished trial as it lands: a killed eval resumes from it
+
+
+def _read_journal(journal: Path, key: dict) -> dict[tuple[str, int], dict]:
+    """The finished trials a journal holds for this checkpoint and execution, by (task, seed);
+    a torn last line (a kill mid-write) is ignored."""
+    done = {}
+    if journal.exists():
+        for line in journal.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if row.get("key") == key:
+                done[(row["trial"]["task"], row["trial"]["seed"])] = row["trial"]
+    return done
+
+
+def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progress: bool) -> list[dict]:
+    """Every job's trial, in job order: taken from the journal where it already ran, else
+    rolled out and appended to the journal (flushed) as it finishes."""
+    from tqdm import tqdm
+
+    done = _read_journal(journal, key)
+    todo = [j for j in jobs if (j[2], j[3]) not in done]
+    if journal.exists() and journal.stat().st_size and not journal.read_bytes().endswith(b"\n"):
+        with open(journal, "a") as log:  # end a torn line, so the next trial starts its own
+            log.write("\n")
+    with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", disable=not progress) as bar, \
+            open(journal, "a") as log:  # fmt: skip
+        n = cap_workers(workers, len(todo), "eval") if workers > 1 and todo else 1
+        stream = results(_trial, todo, n, "eval", lambda: f"{len(done)} finished trials are kept in {journal}",
+                         ordered=False, initializer=torch.set_num_threads, initargs=(1,))  # fmt: skip
+        for _, r in stream:
+            done[(r["task"], r["seed"])] = r
+            log.write(json.dumps({"key": key, "trial": r}) + "\n")
+            log.flush()
             bar.update(1)
-        if workers > 1:
-            pool.close()
-            pool.join()
+    return [done[(j[2], j[3])] for j in jobs]
+
+
+def _write_results(run: Path, spec, step: int, execution: str, results: list[dict]) -> Path:
     import mujoco
+
+    from stair_bench import __version__
+
+    profile = spec.profile
 
     out = {
         "policy": spec.preset.name,
@@ -202,9 +240,7 @@ def evaluate(
         "table": table(results),
     }
     path = run / "results.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(out, indent=2))
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(out, indent=2)))
     return path
 
 

@@ -23,6 +23,7 @@ from stair_bench.harness.checkpoint import pick_device, read_checkpoint, restore
 from stair_bench.harness.config import get_profile
 from stair_bench.harness.data import DATA_CONDITIONS, describe_files, ensure_data
 from stair_bench.harness.run import RunSpec, task_index, write_config
+from stair_bench.locks import exclusive
 from stair_bench.policy.registry import load_preset
 
 
@@ -44,7 +45,6 @@ def train(
     progress: bool = True,
 ) -> Path:
     """Train (or resume) a run; returns its directory."""
-    from tqdm import tqdm
 
     if data not in DATA_CONDITIONS:
         raise ConfigError(f"--data must be one of {list(DATA_CONDITIONS)}, got {data!r}")
@@ -58,6 +58,16 @@ def train(
     spec = dataclasses.replace(spec, encoder=model.describe())
     run = Path(out) / spec.folder
     run.mkdir(parents=True, exist_ok=True)
+    with exclusive(run, "stair-bench train"):
+        _loop(run, spec, model, batches, dev, f"train {policy} on {data}", progress)
+    return run
+
+
+def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bool) -> None:
+    """Train (or resume) the run in `run` to its profile's step count (the caller holds its lock)."""
+    from tqdm import tqdm
+
+    prof, seed = spec.profile, spec.seed
     write_config(run, spec)
     config = spec.to_json()
     opt = torch.optim.AdamW(model.parameters(), lr=prof.lr, weight_decay=1e-4)
@@ -86,7 +96,7 @@ def train(
     if logged:
         with open(run / "log.jsonl", "a") as log:
             log.write(json.dumps({"step": step, **logged}) + "\n")
-    bar = tqdm(total=prof.steps, initial=step, desc=f"train {policy} on {data}", disable=not progress)
+    bar = tqdm(total=prof.steps, initial=step, desc=desc, disable=not progress)
     try:
         with open(run / "log.jsonl", "a") as log:
             t0, n0 = time.perf_counter(), step
@@ -107,7 +117,6 @@ def train(
                     _save(ckpt, model, opt, batches, step, config)
     finally:
         bar.close()
-    return run
 
 
 def train_step(model, opt, batch: dict[str, torch.Tensor], lr: float, where: str) -> float:

@@ -1,0 +1,79 @@
+"""Worker processes shared by `generate` and `eval`: a capped count, and a dead worker told.
+
+`multiprocessing.Pool` waits forever for a job whose worker was killed (an OOM kill, kill -9);
+`concurrent.futures.ProcessPoolExecutor` breaks instead, and `results` turns that into one
+line naming the worker and its exit code. Workers are spawned, not forked: a forked child
+would inherit the parent's GL and torch state.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from stair_bench.errors import StairBenchError
+
+
+class WorkerDiedError(StairBenchError):
+    """A worker process ended without finishing its job."""
+
+
+def cap_workers(requested: int, jobs: int, what: str) -> int:
+    """`requested` capped at the jobs there are and the cores this process may use (a note on
+    stderr when capped): more processes than either only add start-up time and memory."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    usable = max(1, min(requested, jobs, cores))
+    if usable < requested:
+        print(f"{what}: --workers {requested} capped at {usable} ({jobs} jobs, {cores} cores)", file=sys.stderr)
+    return usable
+
+
+def results(
+    fn: Callable[[Any], Any],
+    jobs: Sequence[Any],
+    workers: int,
+    what: str,
+    kept: Callable[[], str],
+    ordered: bool = True,
+    initializer: Callable[..., None] | None = None,
+    initargs: tuple = (),
+) -> Iterator[tuple[int, Any]]:
+    """(job index, fn(job)) for every job: in job order (`ordered`) or as they finish. With one
+    worker the jobs run here. A worker that dies raises WorkerDiedError, whose line ends with
+    `kept()`: what the caller has kept of the finished jobs at that moment."""
+    if workers <= 1:
+        for i, job in enumerate(jobs):
+            yield i, fn(job)
+        return
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=initializer,
+                             initargs=initargs) as pool:  # fmt: skip
+        futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
+        try:
+            if ordered:
+                for future, i in futures.items():
+                    yield i, future.result()
+            else:
+                pending = set(futures)
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for future in done:
+                        yield futures[future], future.result()
+        except BrokenProcessPool:
+            dead = [f"PID {p.pid} (exit code {p.exitcode})" for p in getattr(pool, "_processes", {}).values()
+                    if p.exitcode not in (None, 0)]  # fmt: skip
+            who = ", ".join(dead) or "a worker"
+            raise WorkerDiedError(
+                f"{what}: worker {who} died (killed, or out of memory); {kept()}. Run the same command again to "
+                "continue, with fewer --workers if memory is short"
+            ) from None
+        finally:
+            for future in futures:
+                future.cancel()

@@ -1,0 +1,239 @@
+"""Nothing lost, nothing hung: one writer per output, every interruption resumable, a dead
+worker told in one line, other data another run, a damaged cache rebuilt (issue 15)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from stair_bench.cli import main
+from stair_bench.data.reader import DemoFile
+from stair_bench.data.store import parts_dir
+from stair_bench.demos import generate as gen
+from stair_bench.locks import LockedError, exclusive, lock_path
+from stair_bench.workers import WorkerDiedError, cap_workers, results
+
+TASK = "stack_bowls"
+
+
+# --- locks --------------------------------------------------------------------------------------
+def test_a_second_writer_is_refused_naming_the_holder(tmp_path):
+    out = tmp_path / "x.h5"
+    with exclusive(out, "stair-bench generate"):
+        with pytest.raises(LockedError, match=rf"x\.h5 is being written by PID {os.getpid()} on .*wait for it"):
+            with exclusive(out):
+                pass
+    with exclusive(out):  # released with the block
+        pass
+
+
+def test_a_lock_left_by_a_killed_process_is_taken_over(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    code = f"from stair_bench.locks import exclusive\nwith exclusive({str(out)!r}):\n    print('held', flush=True)\n"
+    code += "    import time; time.sleep(60)"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    with pytest.raises(LockedError, match=f"PID {proc.pid}"):
+        with exclusive(out):
+            pass
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert lock_path(out).exists()  # stale, and taken over
+    with exclusive(out):
+        assert str(os.getpid()) in lock_path(out).read_text()
+
+
+def test_generate_into_a_file_another_generate_is_writing_is_refused(tmp_path, capsys):
+    path = gen.output_path(tmp_path, TASK, "fluent")
+    with exclusive(path, "stair-bench generate"):
+        argv = ["generate", "--task", TASK, "--style", "fluent", "--episodes", "1", "--out", str(tmp_path),
+                "--no-images"]  # fmt: skip
+        assert main(argv) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is being written by PID" in err[0] and "Traceback" not in err[0]
+    assert not path.exists()
+
+
+# --- generate: the pack-and-cleanup window, temporaries, a broken demonstrator ----------------
+def test_a_kill_between_pack_and_cleanup_leaves_a_file_every_command_reads(tmp_path, monkeypatch):
+    """The packed file is renamed into place, then the process dies before the parts go."""
+    real = shutil.rmtree
+
+    def die(path, *a, **k):
+        raise KeyboardInterrupt  # killed here
+
+    monkeypatch.setattr("stair_bench.data.store.shutil.rmtree", die)
+    with pytest.raises(KeyboardInterrupt):
+        gen.generate(TASK, "fluent", 1, out=tmp_path, images=False, progress=False)
+    monkeypatch.setattr("stair_bench.data.store.shutil.rmtree", real)
+    path = gen.output_path(tmp_path, TASK, "fluent")
+    assert parts_dir(path).exists()
+    with DemoFile(path) as f:
+        assert len(f) == 1
+    gen.generate(TASK, "fluent", 2, out=tmp_path, images=False, progress=False)  # the rerun completes it
+    with DemoFile(path) as f:
+        assert len(f) == 2
+    assert not parts_dir(path).exists()
+
+
+def test_temporary_files_of_a_failed_pack_are_removed_by_the_next_run(tmp_path):
+    path = gen.generate(TASK, "fluent", 1, out=tmp_path, images=False, progress=False)
+    junk = path.with_name(f".{path.name}.99999.tmp")
+    junk.write_bytes(b"\0" * 10_000)  # what a full disk left
+    gen.generate(TASK, "fluent", 1, out=tmp_path, images=False, progress=False)
+    assert not junk.exists()
+
+
+def test_a_demonstrator_that_fails_slot_after_slot_stops_with_the_reason(tmp_path, monkeypatch, capsys):
+    calls = []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        return None, gen.MAX_ATTEMPTS, [1, 2, 3, 4]
+
+    monkeypatch.setattr(gen, "make_demo", failing)
+    argv = ["generate", "--task", TASK, "--style", "fluent", "--episodes", "50", "--out", str(tmp_path), "--no-images"]
+    assert main(argv) != 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "slots in a row" in line]
+    assert len(err) == 1 and f"{gen.MAX_FAILED_SLOTS} slots in a row failed" in err[0]
+    assert len(calls) == gen.MAX_FAILED_SLOTS  # not 50 slots, one after another
+
+
+# --- worker processes ---------------------------------------------------------------------------
+def _square_or_die(x: int) -> int:
+    if x == 3:
+        os.kill(os.getpid(), signal.SIGKILL)  # as an OOM kill would
+    time.sleep(0.05)
+    return x * x
+
+
+def test_a_killed_worker_is_told_in_one_line_not_waited_for():
+    got = []
+    t0 = time.time()
+    with pytest.raises(WorkerDiedError, match=r"worker .*died \(killed, or out of memory\); kept 1\. Run the same"):
+        for i, r in results(_square_or_die, [1, 2, 3, 4, 5, 6], 2, "test", lambda: f"kept {len(got)}"):
+            got.append((i, r))
+            if len(got) == 1:
+                time.sleep(0.5)  # the killed job's worker dies meanwhile
+    assert time.time() - t0 < 60
+    assert got[0] == (0, 1)
+
+
+def test_workers_are_capped_at_the_jobs_and_cores_with_a_note(capsys):
+    assert cap_workers(64, 3, "eval") <= 3
+    assert "capped" in capsys.readouterr().err
+    assert cap_workers(1, 10, "eval") == 1
+    assert capsys.readouterr().err == ""
+
+
+# --- the render-mesh cache ----------------------------------------------------------------------
+def test_an_altered_render_mesh_cache_entry_is_rebuilt(private_cache):
+    from stair_bench.env import StairBenchEnv
+
+    StairBenchEnv(TASK, obs_mode="state")  # builds the entry (or finds it)
+    entries = list((private_cache / "render_meshes").glob("*.npz"))
+    assert entries
+    entry = entries[0]
+    with np.load(entry) as z:
+        arrays = {k: z[k] for k in z.files}
+    size = next(k for k in arrays if k.endswith("/size"))
+    arrays[size] = arrays[size] * 3  # loadable, but not what was built
+    with open(entry, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    from stair_bench import render_meshes
+
+    with pytest.raises(ValueError, match="checksum"):
+        render_meshes._load(entry)
+    env = StairBenchEnv(TASK, obs_mode="state")
+    with np.load(entry) as z:  # rebuilt: the original sizes back, a valid checksum
+        assert np.allclose(z[size] * 3, arrays[size])
+    render_meshes._load(entry)
+    env.reset(seed=0)
+
+
+@pytest.mark.parametrize("broken", ["cache_dir", "atomic_write"])
+def test_a_cache_that_cannot_be_written_warns_and_works_from_memory(broken, tmp_path, monkeypatch):
+    """A read-only or full cache folder (simulated: tests may run as root, who writes anywhere)."""
+    from stair_bench import render_meshes
+    from stair_bench.robot import load_piper_spec
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(tmp_path))
+
+    monkeypatch.setattr(render_meshes, "cache_dir", (lambda: tmp_path) if broken == "atomic_write" else denied)
+    monkeypatch.setattr(render_meshes, "atomic_write", denied)
+    with pytest.warns(UserWarning, match="STAIR_BENCH_CACHE"):
+        lean = render_meshes.lean_arm(load_piper_spec(), "agilex_piper")
+    assert lean.links and lean.collision
+
+
+# --- eval: a journal of finished trials ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    from stair_bench.harness.train import train
+
+    root = tmp_path_factory.mktemp("robust")
+    return train("baseline", "fluent", [TASK], "smoke", root / "runs", root / "data", "cpu", progress=False)
+
+
+def test_a_killed_eval_keeps_its_trials_and_the_rerun_finishes_only_the_rest(smoke_run, monkeypatch):
+    from stair_bench.harness import evaluate as ev
+
+    real, ran = ev._trial, []
+
+    def trial_then_die(job):
+        if len(ran) == 2:
+            raise KeyboardInterrupt  # killed after two trials
+        ran.append(job[3])
+        return real(job)
+
+    monkeypatch.setattr(ev, "_trial", trial_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        ev.evaluate(smoke_run, trials=4, device="cpu", progress=False)
+    assert not (smoke_run / "results.json").exists()
+    lines = (smoke_run / ev.JOURNAL).read_text().splitlines()
+    assert len(lines) == 2
+    with open(smoke_run / ev.JOURNAL, "a") as f:
+        f.write('{"key": {"torn')  # and the kill tore a third line
+    ran.clear()
+    monkeypatch.setattr(ev, "_trial", lambda job: (ran.append(job[3]), real(job))[1])
+    path = ev.evaluate(smoke_run, trials=4, device="cpu", progress=False)
+    assert len(ran) == 2  # only the two missing trials
+    resumed = json.loads(path.read_text())["trials"]
+    (smoke_run / ev.JOURNAL).unlink()
+    fresh = json.loads(ev.evaluate(smoke_run, trials=4, device="cpu", progress=False).read_text())["trials"]
+    assert resumed == fresh
+
+
+def test_eval_of_a_run_that_is_training_is_refused(smoke_run, capsys):
+    with exclusive(smoke_run, "stair-bench train"):
+        assert main(["eval", str(smoke_run), "--trials", "1", "--device", "cpu"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is being written by PID" in err[-1]
+
+
+# --- a run's identity includes its data's content ----------------------------------------------
+def test_other_data_with_the_same_header_is_another_run(tmp_path, smoke_run):
+    import h5py
+
+    from stair_bench.harness.train import train
+
+    data = tmp_path / "data" / "smoke" / TASK
+    data.mkdir(parents=True)
+    src = next((smoke_run.parent.parent / "data" / "smoke" / TASK).glob("fluent.h5"))
+    shutil.copy(src, data / "fluent.h5")
+    same = train("baseline", "fluent", [TASK], "smoke", smoke_run.parent, tmp_path / "data", "cpu", progress=False)
+    assert same == smoke_run  # the same data in another folder: the same run
+    with h5py.File(data / "fluent.h5", "r+") as f:
+        f["data/demo_0/actions"][0] += 0.01  # the same generator header, other content
+    other = train("baseline", "fluent", [TASK], "smoke", smoke_run.parent, tmp_path / "data", "cpu", progress=False)
+    assert other != smoke_run
