@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from stair_bench.errors import ConfigError, StairBenchError
 
@@ -24,6 +25,7 @@ def _task_rows() -> list[dict[str, object]]:
             "max_episode_steps": t.max_episode_steps,
             "timestep_s": t.timestep(),
             "tolerances": dict(t.tolerances),
+            "states": ["start", *t.constructed_states],  # what `video --state` draws
         }
         for t in TASKS.values()
     ]
@@ -124,7 +126,8 @@ def cmd_stats(args: argparse.Namespace) -> None:
 def cmd_train(args: argparse.Namespace) -> None:
     from stair_bench.harness.train import train
 
-    run = train(args.policy, args.data, args.tasks, args.profile, args.out, args.data_dir, args.device, args.seed)
+    out, data_dir = _folders(args)
+    run = train(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed)
     print(f"trained {run}")
 
 
@@ -143,7 +146,8 @@ def cmd_run(args: argparse.Namespace) -> None:
     from stair_bench.harness.evaluate import evaluate, format_table
     from stair_bench.harness.train import train
 
-    run = train(args.policy, args.data, args.tasks, args.profile, args.out, args.data_dir, args.device, args.seed)
+    out, data_dir = _folders(args)
+    run = train(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed)
     # one rollout per core (each with one torch thread); the trials do not depend on it
     path = evaluate(run, None, args.device, workers=1 if args.profile.startswith("smoke") else default_workers())
     print(format_table(json.loads(path.read_text())))
@@ -164,14 +168,23 @@ def cmd_probe(args: argparse.Namespace) -> None:
 
 
 def _train_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", required=True, help="a preset in policies/ (baseline, resample, bc)")
+    from stair_bench.paths import presets_dir
+
+    presets = ", ".join(sorted(f.stem for f in presets_dir().glob("*.toml")))
+    p.add_argument("--policy", required=True, help=f"a preset in policies/ ({presets}) or a .toml path")
     p.add_argument("--data", default="fluent", help="fluent or deliberate demonstrations")
     p.add_argument("--tasks", nargs="+", help="task names (default: the six paper tasks)")
     p.add_argument("--profile", default="smoke", help="smoke, smoke-state, cpu, state or paper")
-    p.add_argument("--out", default="runs", help="runs folder")
-    p.add_argument("--data-dir", default="data", help="demo files go to DATA_DIR/<profile>/")
+    p.add_argument("--out", help="runs folder (default: runs)")
+    p.add_argument("--data-dir", help="demo files go to DATA_DIR/<profile>/ (default: data, or OUT/data with --out)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the run's seed (weights, sampling, noise)")
+
+
+def _folders(args: argparse.Namespace) -> tuple[str, str]:
+    """(runs folder, data folder): demos go beside the runs when --out names another place."""
+    out = args.out or "runs"
+    return out, args.data_dir or ("data" if args.out is None else str(Path(args.out) / "data"))
 
 
 def cmd_view(args: argparse.Namespace) -> None:
@@ -210,9 +223,22 @@ def cmd_bench(args: argparse.Namespace) -> None:
     print(json.dumps(results, indent=2) if args.json else format_bench(results))
 
 
+class _Help(argparse.HelpFormatter):
+    """Help that shows an option's default where it has one and its text does not say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = action.default is not None and action.default is not False and action.default != argparse.SUPPRESS
+        if shown and "default" not in text and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stair-bench", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+    add_parser = sub.add_parser
+    sub.add_parser = lambda *a, **k: add_parser(*a, formatter_class=_Help, **k)  # type: ignore[method-assign]
 
     p = sub.add_parser("tasks", help="list the registered tasks")
     p.add_argument("--json", action="store_true", help="print a JSON list of objects")
@@ -225,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="demo i first tries env seed SEED + i")
     p.add_argument("--out", default="data", help="output folder DIR")
     p.add_argument("--workers", type=int, default=1, help="processes (the result does not depend on it)")
-    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--image-size", type=int, default=128, help="rendered image side in pixels")
     p.add_argument("--no-images", action="store_true", help="record states only (fast)")
     p.add_argument("--cameras", help="comma-separated cameras to record (default: all; e.g. primary)")
     p.set_defaults(func=cmd_generate)
@@ -287,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--state",
         help="write one primary-camera frame (.png) of the start state ('start'), the solved state "
-        "('solved') or a near miss instead of a clip",
+        "('solved') or a near miss instead of a clip (each task's: `stair-bench tasks --json`, 'states')",
     )
     p.set_defaults(func=cmd_video)
 

@@ -37,6 +37,11 @@ def asset_path(*parts: str) -> pathlib.Path:
     raise FileNotFoundError(f"stair-bench's assets/ folder is missing beside {package}; reinstall the package")
 
 
+def presets_dir() -> pathlib.Path:
+    """`policies/` at the top of the repository: the built-in policy presets."""
+    return pathlib.Path(__file__).resolve().parents[1] / "policies"
+
+
 def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> None:
     """Call `write(tmp)` and move tmp onto `path`, so readers never see a half-written file.
 

@@ -16,6 +16,7 @@ from typing import Any
 
 from stair_bench.data.resample import ResampleConfig
 from stair_bench.errors import ConfigError, UnknownNameError
+from stair_bench.paths import presets_dir
 from stair_bench.policy.base import ModelConfig, Policy, PolicyConfig
 from stair_bench.tables import parse_table, table_dict
 
@@ -96,11 +97,6 @@ def parse_preset(data: dict[str, Any], name: str, where: str) -> Preset:
     resample = parse_table(ResampleConfig, data.get(ResampleConfig.table), where, ResampleConfig.table)
     options = parse_table(cls.config_class, data.get(options_table), where, options_table)
     return Preset(name=name, model=model, resample=resample, options=options)
-
-
-def presets_dir() -> Path:
-    """`policies/` at the top of the repository."""
-    return Path(__file__).resolve().parents[2] / "policies"
 
 
 def load_preset(name: str) -> Preset:

@@ -28,9 +28,10 @@ Success
     The shackle has risen >= 8 mm out of the body with the key in the lock (the blade's tip
     within 3 mm of the keyway's axis and >= 10 mm below the plate), the cylinder turned
     >= 20 deg, and no mechanism joint beyond its range: the moment the key opens it (an
-    episode ends there; a released cylinder springs back to ~10 deg, the shackle stays out). Without the key the shackle can only rise when a blow
-    drives a contact through (MuJoCo's limits and contacts are soft): random arms that smash the
-    lock did so on 7 of 20 seeds, with the pin, cylinder or shackle far outside their ranges.
+    episode ends there; a released cylinder springs back to ~10 deg, the shackle stays out).
+    Without the key the shackle can only rise when a blow drives a contact through (MuJoCo's
+    limits and contacts are soft): random arms that smash the lock did so on 7 of 20 seeds,
+    with the pin, cylinder or shackle far outside their ranges.
 Alignment phase
     The blade's tip is within 20 mm (horizontally) of the keyhole and less than 20 mm above
     it, or the key is inside the lock (touching its mechanism).
