@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pytest
 
 from tests.task_helpers import settle, state_env
 
@@ -32,7 +33,7 @@ def _force(env, seconds: float, shackle_n: float = 0.0, cylinder_nm: float = 0.0
 
 def test_shackle_cannot_be_pulled_open_without_the_key():
     env = _lock_env()
-    _force(env, 1.0, shackle_n=20.0)
+    _force(env, 1.0, shackle_n=50.0)
     m = env.task.mechanism(env.data)
     assert m["shackle"] < 1e-3
     assert not env.task.evaluate(env.data).success
@@ -138,3 +139,33 @@ def test_the_cam_frees_the_shackle_only_past_about_45_degrees():
     finally:
         env.data.qfrc_applied[:] = 0
     assert released is not None and 40 <= released <= 55, released
+
+
+@pytest.mark.parametrize("state", [None, "key_in_not_turned"])
+def test_a_lock_knocked_over_or_dropped_stays_shut(state):
+    """Tipped onto its side, or dropped from 10 cm (with the key in but not turned, too): the
+    mechanism holds, so the shackle never comes out."""
+    from scipy.spatial.transform import Rotation
+
+    for pose in ("side", "drop") if state is None else ("drop",):
+        env = _lock_env(state)
+        settle(env, 0.2)
+        lock = env.model.body("lock").id
+        adr = env.model.jnt_qposadr[env.model.body_jntadr[lock]]
+        if pose == "side":  # on its side, as a knock leaves it
+            q = Rotation.from_euler("x", 90, degrees=True) * Rotation.from_quat(env.data.qpos[adr + 3 : adr + 7],
+                                                                                scalar_first=True)  # fmt: skip
+            env.data.qpos[adr + 3 : adr + 7] = q.as_quat(scalar_first=True)
+            env.data.qpos[adr + 2] += 0.03
+        else:
+            env.data.qpos[adr + 2] += 0.10
+        if state is not None:  # the key in its keyway falls with the lock
+            key = env.model.body("key").id
+            env.data.qpos[env.model.jnt_qposadr[env.model.body_jntadr[key]] + 2] += 0.10
+        mujoco.mj_forward(env.model, env.data)
+        rise, ever = 0.0, False
+        for _ in range(60):
+            env.step(env.data.ctrl[env.robot.actuator_ids].astype(np.float32))
+            rise = max(rise, env.task.mechanism(env.data)["shackle"])
+            ever |= bool(env.task.evaluate(env.data).success)
+        assert rise < 0.008 and not ever, (pose, rise)
