@@ -134,9 +134,23 @@ def cmd_train(args: argparse.Namespace) -> None:
 def cmd_eval(args: argparse.Namespace) -> None:
     from stair_bench.harness.evaluate import evaluate, format_table
 
-    path = evaluate(
-        args.checkpoint, args.trials, args.device, args.video, workers=args.workers, execution=args.execution
-    )
+    try:
+        offsets = tuple(float(x) if "." in x else int(x) for x in args.offsets.split(","))
+    except ValueError:
+        raise ConfigError(f"--offsets must be comma-separated numbers, got {args.offsets!r}") from None
+    if args.checkpoint.startswith("scripted-"):
+        from stair_bench.harness.recovery import evaluate_scripted
+        from stair_bench.harness.train import task_names
+
+        style = args.checkpoint.removeprefix("scripted-")
+        if style not in ("fluent", "deliberate") or args.protocol != "recovery":
+            raise ConfigError(
+                "scripted reference rows are scripted-fluent or scripted-deliberate, with --protocol recovery"
+            )
+        path = evaluate_scripted(style, task_names(args.tasks), args.trials or 20, offsets, args.out, args.workers)
+    else:
+        path = evaluate(args.checkpoint, args.trials, args.device, args.video, workers=args.workers,
+                        execution=args.execution, protocol=args.protocol, offsets=offsets)  # fmt: skip
     print(format_table(json.loads(path.read_text())))
     print(f"wrote {path}")
 
@@ -261,7 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="closed-loop rollouts of a trained run; writes results.json")
-    p.add_argument("checkpoint", help="a run folder (or its checkpoint.pt)")
+    p.add_argument(
+        "checkpoint",
+        help="a run folder (or its checkpoint.pt), or scripted-fluent / scripted-deliberate: "
+        "the demonstrator as a recovery reference row",
+    )
     p.add_argument("--trials", type=int, help="per task (default: the profile's)")
     p.add_argument("--device", default="auto")
     p.add_argument("--video", action="store_true", help="also write an mp4 per trial")
@@ -271,6 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
         default="receding",
         help="receding (execute half of each chunk, replan) or ensemble (ACT-style temporal ensembling)",
     )
+    p.add_argument("--protocol", default="full", help="full (whole episodes) or recovery (perturbed hand-overs)")
+    p.add_argument("--offsets", default="0,1,2,3", help="recovery: offsets in capture ranges")
+    p.add_argument("--tasks", nargs="+", help="with --scripted: task names (default: the six paper tasks)")
+    p.add_argument("--out", default="runs", help="with --scripted: where its reference row goes")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("run", help="generate the data if missing, train, evaluate, print the table")

@@ -235,6 +235,11 @@ class StairBenchEnv(gym.Env):
             slots.append(scalars)
         return np.concatenate(slots).astype(np.float32)
 
+    def observation(self) -> dict[str, np.ndarray]:
+        """The observation of the current state, for a state set from outside (a restored
+        hand-over) where no `step` returned one."""
+        return self._observation()
+
     def _observation(self) -> dict[str, np.ndarray]:
         qpos = self.data.qpos[self.robot.qpos_adr].astype(np.float32)
         obs = {"qpos": qpos, "gripper_width": 2.0 * qpos[GRIPPER_INDEX]}

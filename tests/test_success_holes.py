@@ -130,3 +130,22 @@ def test_flailing_arms_never_succeed(task, per_step):
 def test_flailing_arms_never_succeed_over_20_seeds_and_the_full_horizon(task, per_step):
     wins = [s for s in range(20) if flail(task, seed=100 + s, per_step=per_step)["success_at"] is not None]
     assert wins == [], f"{task}: unearned successes on seeds {wins}"
+
+
+@pytest.mark.parametrize("yaw_deg", [30, 45])
+def test_a_brick_flush_on_the_studs_at_a_yaw_the_seat_cannot_take_is_not_seated(yaw_deg):
+    """Found by an adversarial search: a brick placed flush but turned 45 deg (its walls through
+    the studs, held there by four balanced contacts) counted as seated; the yaw was computed
+    and ignored."""
+    from stair_bench.geometry import yaw_matrix
+
+    env = state_env("stack_lego")
+    env.reset(seed=21)
+    seat = env.task._seat(env.data)
+    pose = seat.copy()
+    pose[:3, :3] = seat[:3, :3] @ yaw_matrix(np.deg2rad(yaw_deg))
+    env.task.place(env.data, "lego_brick", pose)
+    mujoco.mj_forward(env.model, env.data)
+    assert not env.task.evaluate(env.data).conditions["seated"]
+    settle(env, 1.0)
+    assert not env.task.evaluate(env.data).success

@@ -25,6 +25,7 @@ from stair_bench.env import StairBenchEnv
 from stair_bench.errors import ConfigError
 from stair_bench.harness.checkpoint import load_run
 from stair_bench.harness.config import Profile
+from stair_bench.harness.recovery import OFFSETS, recovery_rollout, recovery_seeds
 from stair_bench.locks import exclusive
 from stair_bench.paths import atomic_write
 from stair_bench.workers import cap_workers, results
@@ -56,6 +57,18 @@ class TemporalEnsemble:
         return (w[:, None] * preds).sum(0) / w.sum()
 
 
+def make_env(task: str, profile: Profile, video: bool = False) -> StairBenchEnv:
+    """The env a run's trials use: its track's observations, images and cameras."""
+    track = profile.observation
+    return StairBenchEnv(
+        task,
+        obs_mode=track["mode"],
+        image_size=track["image_size"],
+        cameras=tuple(track["cameras"]),
+        render_mode="rgb_array" if video else None,
+    )
+
+
 def rollout(
     model,
     task: str,
@@ -66,18 +79,31 @@ def rollout(
     video: bool = False,
     execution: str = "receding",
 ) -> dict:
-    track = profile.observation
-    env = StairBenchEnv(
-        task,
-        obs_mode=track["mode"],
-        image_size=track["image_size"],
-        cameras=tuple(track["cameras"]),
-        render_mode="rgb_array" if video else None,
-    )
+    env = make_env(task, profile, video)
     obs, _ = env.reset(seed=seed)
     horizon = (
         env.task.max_episode_steps if profile.max_steps is None else min(profile.max_steps, env.task.max_episode_steps)
     )
+    out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
+    env.close()
+    return {"task": task, "level": env.task.level, "seed": seed, **out}
+
+
+def drive(
+    model,
+    env: StairBenchEnv,
+    obs: dict[str, np.ndarray],
+    task_index: int,
+    seed: int,
+    horizon: int,
+    profile: Profile,
+    dev,
+    video: bool = False,
+    execution: str = "receding",
+) -> dict:
+    """The policy in control of `env` from `obs` for up to `horizon` steps, until success or a
+    physics error: success, steps, the key conditions ever reached, the final pose error."""
+    track = profile.observation
     if execution not in EXECUTIONS:
         raise ConfigError(f"execution must be one of {list(EXECUTIONS)}, got {execution!r}")
     replan = max(1, model.cfg.horizon // 2) if execution == "receding" else 1
@@ -103,14 +129,11 @@ def rollout(
         success = bool(info["is_success"])
         now = {**env.task.key_conditions(env.data), "alignment": env.task.in_alignment(env.data)}
         reached = {k: reached[k] or bool(v) for k, v in now.items()}
-    env.close()
     return {
-        "task": task,
-        "level": env.task.level,
-        "seed": seed,
         "success": success,
         "steps": steps,
         "reached": reached,
+        "final_pose_error": [float(x) for x in env.task.pose_error(env.data)],
         **({"physics_error": env.physics_error} if env.physics_error else {}),
         "_frames": frames,
     }
@@ -133,15 +156,18 @@ def _trial(job: tuple) -> dict:
     """One rollout (in this process or a worker: the checkpoint is loaded once per process)."""
     from stair_bench.video import write_video
 
-    checkpoint, device, task, seed, video, execution = job
+    checkpoint, device, task, seed, video, execution, m = job
     if checkpoint not in _LOADED:
         _LOADED[checkpoint] = load_run(checkpoint, device)
     model, spec, _, dev = _LOADED[checkpoint]
-    r = rollout(model, task, spec.task_index[task], seed, spec.profile, dev, video, execution)
+    if m is None:
+        r = rollout(model, task, spec.task_index[task], seed, spec.profile, dev, video, execution)
+    else:
+        r = recovery_rollout(model, task, spec.task_index[task], seed, m, spec.profile, dev, video, execution)
     frames = r.pop("_frames")
     if video and frames:
         run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
-        write_video(run / "videos" / f"{task}-{seed}.mp4", frames)
+        write_video(run / "videos" / (f"{task}-{seed}.mp4" if m is None else f"{task}-{seed}-m{m}.mp4"), frames)
     return r
 
 
@@ -153,8 +179,11 @@ def evaluate(
     progress: bool = True,
     workers: int = 1,
     execution: str = "receding",
+    protocol: str = "full",
+    offsets: tuple[float, ...] = OFFSETS,
 ) -> Path:
-    """Roll out a checkpoint on every task it was trained on; writes results.json beside it.
+    """Roll out a checkpoint on every task it was trained on; writes results.json beside it
+    (the recovery protocol: results_recovery.json, `trials` per task and offset).
     `workers` processes share the trials (the results do not depend on how many). Each
     finished trial goes to the run's trials journal at once, so a killed eval keeps its trials
     and the same command continues; results.json is replaced only when every trial is in."""
@@ -165,15 +194,29 @@ def evaluate(
     run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
     if execution not in EXECUTIONS:
         raise ConfigError(f"--execution must be one of {list(EXECUTIONS)}, got {execution!r}")
-    jobs = [(str(checkpoint), device, t, s, video, execution) for t in spec.tasks for s in eval_seeds(trials)]
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"--protocol must be one of {list(PROTOCOLS)}, got {protocol!r}")
+    if protocol == "recovery" and (not offsets or min(offsets) < 0):
+        raise ConfigError(f"--offsets must be capture-range multiples >= 0, got {list(offsets)}")
+    ck = str(checkpoint)
+    if protocol == "full":
+        jobs = [(ck, device, t, s, video, execution, None) for t in spec.tasks for s in eval_seeds(trials)]
+    else:  # a seed's offsets side by side: a worker computes its hand-over once
+        jobs = [(ck, device, t, s, video, execution, m) for t in spec.tasks for s in recovery_seeds(trials)
+                for m in offsets]  # fmt: skip
+    key = {"config_hash": spec.hash, "step": step, "execution": execution, "protocol": protocol}
     with exclusive(run, "stair-bench eval"):
-        results = _run_trials(jobs, run / JOURNAL, {"config_hash": spec.hash, "step": step, "execution": execution},
-                              workers, progress)  # fmt: skip
-        path = _write_results(run, spec, step, execution, results)
+        results = _run_trials(jobs, run / JOURNAL, key, workers, progress)
+        path = _write_results(run, spec, step, execution, results, protocol)
     return path
 
 
 JOURNAL = "trials.jsonl"  # each finished trial as it lands: a killed eval resumes from it
+PROTOCOLS = ("full", "recovery")
+
+
+def _trial_id(task: str, seed: int, m) -> tuple:
+    return (task, seed, m)
 
 
 def _read_journal(journal: Path, key: dict) -> dict[tuple[str, int], dict]:
@@ -187,7 +230,8 @@ def _read_journal(journal: Path, key: dict) -> dict[tuple[str, int], dict]:
             except json.JSONDecodeError:
                 continue
             if row.get("key") == key:
-                done[(row["trial"]["task"], row["trial"]["seed"])] = row["trial"]
+                t = row["trial"]
+                done[_trial_id(t["task"], t["seed"], t.get("m"))] = t
     return done
 
 
@@ -197,7 +241,7 @@ def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progr
     from tqdm import tqdm
 
     done = _read_journal(journal, key)
-    todo = [j for j in jobs if (j[2], j[3]) not in done]
+    todo = [j for j in jobs if _trial_id(j[2], j[3], j[6]) not in done]
     if journal.exists() and journal.stat().st_size and not journal.read_bytes().endswith(b"\n"):
         with open(journal, "a") as log:  # end a torn line, so the next trial starts its own
             log.write("\n")
@@ -207,14 +251,14 @@ def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progr
         stream = results(_trial, todo, n, "eval", lambda: f"{len(done)} finished trials are kept in {journal}",
                          ordered=False, initializer=torch.set_num_threads, initargs=(1,))  # fmt: skip
         for _, r in stream:
-            done[(r["task"], r["seed"])] = r
+            done[_trial_id(r["task"], r["seed"], r.get("m"))] = r
             log.write(json.dumps({"key": key, "trial": r}) + "\n")
             log.flush()
             bar.update(1)
-    return [done[(j[2], j[3])] for j in jobs]
+    return [done[_trial_id(j[2], j[3], j[6])] for j in jobs]
 
 
-def _write_results(run: Path, spec, step: int, execution: str, results: list[dict]) -> Path:
+def _write_results(run: Path, spec, step: int, execution: str, results: list[dict], protocol: str = "full") -> Path:
     import mujoco
 
     from stair_bench import __version__
@@ -236,10 +280,11 @@ def _write_results(run: Path, spec, step: int, execution: str, results: list[dic
             "mujoco": mujoco.__version__,
             "python": platform.python_version(),
         },
+        "protocol": protocol,
         "trials": results,
-        "table": table(results),
+        "table": table(results) if protocol == "full" else recovery_table(results),
     }
-    path = run / "results.json"
+    path = run / ("results.json" if protocol == "full" else "results_recovery.json")
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps(out, indent=2)))
     return path
 
@@ -263,7 +308,37 @@ def table(results: list[dict]) -> dict:
     }
 
 
+def recovery_table(results: list[dict]) -> dict:
+    """Success per offset m: per task, per level and overall (the recovery curves)."""
+    offsets = sorted({r["m"] for r in results})
+    out: dict = {"offsets": offsets, "per_task": {}, "per_level": {}, "overall": {}}
+    for m in offsets:
+        rows = [r for r in results if r["m"] == m]
+        t = table(rows)
+        for name, row in t["per_task"].items():
+            out["per_task"].setdefault(name, {})[str(m)] = row
+        for level, row in t["per_level"].items():
+            if row["trials"]:
+                out["per_level"].setdefault(level, {})[str(m)] = row
+        out["overall"][str(m)] = t["overall"]
+    return out
+
+
+def format_recovery(res: dict) -> str:
+    t = res["table"]
+    head = "".join(f"  m={m:<5}" for m in t["offsets"])
+    lines = [
+        f"{res['policy']} on {res['data']} ({res['profile']} profile): recovery, success by offset",
+        f"  {'':16s}{head}",
+    ]
+    for name, row in [*t["per_task"].items(), *t["per_level"].items(), ("overall", t["overall"])]:
+        lines.append(f"  {name:16s}" + "".join(f"  {row[str(m)]['success']:6.1%}" for m in t["offsets"]))
+    return "\n".join(lines)
+
+
 def format_table(res: dict) -> str:
+    if res.get("protocol") == "recovery":
+        return format_recovery(res)
     t = res["table"]
     lines = [f"{res['policy']} on {res['data']} ({res['profile']} profile, {res['train_steps']} steps)"]
     for name, row in t["per_task"].items():

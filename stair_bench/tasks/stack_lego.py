@@ -17,8 +17,9 @@ Randomisation
     [0.26, 0.34] m, y in [-0.38, -0.32] m, yaw +-30 deg.
 Success
     The loose brick sits flush on the base (bottom within 1 mm of the base's top, tilt < 3
-    deg, centres within 2.5 mm), at rest, no finger of either arm touches it, and the base stands (within
-    10 deg of upright: an upturned assembly is no success).
+    deg, yaw within 15 deg of a quarter turn, centres within 2.5 mm), at rest, no finger of
+    either arm touches it, and the base stands (within 10 deg of upright: an upturned assembly
+    is no success).
 Alignment phase
     The loose brick is off the table within 40 mm (horizontally) and 50 mm (above flush) of
     its seat, or touching the base.
@@ -56,6 +57,9 @@ BASE_X, BASE_Y = (0.30, 0.36), (-0.20, -0.13)
 LOOSE_X, LOOSE_Y = (0.26, 0.34), (-0.38, -0.32)
 YAW_RANGE = (-np.pi / 6, np.pi / 6)
 FLUSH_TOL, TILT_TOL, CENTRE_TOL = 0.001, np.deg2rad(3.0), 0.0025
+# The seat's play in yaw is ~11-13 deg (a seated brick twisted under a press stops there); a brick
+# "flush" at a larger yaw can only be one placed with its walls through the studs.
+YAW_TOL = np.deg2rad(15.0)
 GRASP_HEIGHT = 0.028  # TCP above the loose brick's bottom
 REST_SPEED = 0.01
 STUD_XY = [(sx * PITCH / 2, sy * PITCH / 2) for sx in (-1, 1) for sy in (-1, 1)]
@@ -163,8 +167,8 @@ class StackLego(Task):
         return np.array([*d, yaw, tilt])
 
     def _flush(self, data: mujoco.MjData) -> bool:
-        dx, dy, dz, _, tilt = self._error(data)
-        return bool(abs(dz) < FLUSH_TOL and tilt < TILT_TOL and np.hypot(dx, dy) < CENTRE_TOL)
+        dx, dy, dz, yaw, tilt = self._error(data)
+        return bool(abs(dz) < FLUSH_TOL and tilt < TILT_TOL and yaw < YAW_TOL and np.hypot(dx, dy) < CENTRE_TOL)
 
     # --- state queries --------------------------------------------------------------------
     def key_conditions(self, data: mujoco.MjData) -> dict[str, bool]:

@@ -1,0 +1,154 @@
+"""`stair-bench eval --protocol recovery`: success from perturbed hand-over states (issue 19).
+
+Full episodes mix alignment with everything else (transport, grasping, drift over hundreds of
+steps). A recovery trial isolates it: the task's scripted fluent plan carries the object to
+the hand-over (`demos/handover.py`), the object is moved physically by m capture ranges (and
+turned by up to m x half the angular tolerance), and the policy takes over for
+`recovery_horizon(task)` steps: twice the mean alignment length of the task's deliberate
+demos (measured with `stair-bench stats` on 30 seeds per task, README's demonstrations table),
+so a policy has the time a careful demonstrator takes, twice over.
+
+Seeds are `RECOVERY_SEED_BASE + k`, disjoint from the generators' (< 10^8) and from the full
+protocol's (10^9 + k). Trial (seed, m) is a function of both alone: the hand-over of a seed
+is the same for every m and every row, and the direction of its offset is the same for every
+m, so a row's curve over m is paired across offsets and across rows.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from stair_bench.demos.handover import Handover, perturb, perturbation, restore, run_to_handover
+from stair_bench.env import StairBenchEnv
+
+RECOVERY_SEED_BASE = 1_500_000_000
+OFFSETS = (0, 1, 2, 3)
+#: mean alignment frames per trajectory of 30 deliberate demos per task (2026-12-16)
+DELIBERATE_ALIGNMENT_FRAMES = {
+    "stack_bowls": 264,
+    "stack_lego": 218,
+    "insert_flowers": 236,
+    "insert_pen_cap": 356,
+    "coin_into_safe": 203,
+    "open_lock": 283,
+}
+
+
+def recovery_seeds(trials: int) -> list[int]:
+    return [RECOVERY_SEED_BASE + k for k in range(trials)]
+
+
+def recovery_horizon(task: str) -> int:
+    return 2 * DELIBERATE_ALIGNMENT_FRAMES.get(task, 250)
+
+
+_HANDOVERS: dict[tuple[str, int], tuple[np.ndarray, object]] = {}  # per process: (task, seed) -> state
+
+
+def start(env: StairBenchEnv, seed: int, m: float) -> dict:
+    """Put `env` at trial (seed, m)'s perturbed hand-over; returns what the trial records of it.
+    The nominal hand-over of a seed is computed once per process and restored after."""
+    key = (env.task.name, seed)
+    if key not in _HANDOVERS:
+        h = run_to_handover(env, seed)
+        _HANDOVERS[key] = (h.state, h.insertion)
+    state, ins = _HANDOVERS[key]
+    env.reset(seed=seed)  # the episode's bookkeeping; the state is then the hand-over's
+    restore(env, state)
+    spec = perturbation(ins, m, seed)
+    return {**spec, **perturb(env, ins, spec), "handover_pose_error": [float(x) for x in env.task.pose_error(env.data)]}
+
+
+def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
+    """A reference row: the scripted demonstrator in `style` finishing from the perturbed
+    hand-over (its plan goes on from where it stopped, closed-loop on the object's pose)."""
+    from stair_bench.demos.demonstrator import execute
+
+    env = StairBenchEnv(task, obs_mode="state")
+    h: Handover = run_to_handover(env, seed, style)
+    spec = perturbation(h.insertion, m, seed)
+    record = {**spec, **perturb(env, h.insertion, spec, h.servo)}
+    horizon = recovery_horizon(task)
+    steps, success = 0, False
+    reached = dict.fromkeys([*env.task.key_conditions(env.data), "alignment"], False)
+
+    class _Done(Exception):
+        pass
+
+    def count(action, result) -> None:
+        nonlocal steps, success, reached
+        steps += 1
+        success = bool(result[4]["is_success"])
+        now = {**env.task.key_conditions(env.data), "alignment": env.task.in_alignment(env.data)}
+        reached = {k: reached[k] or bool(v) for k, v in now.items()}
+        if result[2] or steps >= horizon:
+            raise _Done
+
+    servo = h.servo
+    servo.on_step = count
+    try:
+        for seg in itertools.chain([h.first], h.plan):  # lazily: each segment reads the scene as it is
+            for styled in h.episode.apply(seg):
+                execute(servo, styled)
+        while True:  # the plan ran out: hold until the horizon
+            servo.hold(1)
+    except _Done:
+        pass
+    out = {"task": task, "level": env.task.level, "seed": seed, "success": success, "steps": steps,
+           "reached": reached, "final_pose_error": [float(x) for x in env.task.pose_error(env.data)],
+           "protocol": "recovery", **record}  # fmt: skip
+    env.close()
+    return out
+
+
+def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, profile, dev, video: bool = False,
+                     execution: str = "receding") -> dict:  # fmt: skip
+    """One policy trial of the recovery protocol (evaluate's worker calls it)."""
+    from stair_bench.harness.evaluate import drive, make_env
+
+    env = make_env(task, profile, video)
+    record = start(env, seed, m)
+    obs = env.observation()
+    horizon = recovery_horizon(task) if profile.max_steps is None else min(profile.max_steps, recovery_horizon(task))
+    out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
+    env.close()
+    return {"task": task, "level": env.task.level, "seed": seed, **out, "protocol": "recovery", **record}
+
+
+def _scripted_job(job: tuple) -> dict:
+    return scripted_trial(*job)
+
+
+def evaluate_scripted(style: str, tasks, trials: int, offsets=OFFSETS, out=".", workers: int = 1,
+                      progress: bool = True):  # fmt: skip
+    """The reference row of the scripted demonstrator in `style`: OUT/scripted-<style>/results_recovery.json."""
+    import json
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from stair_bench.errors import ConfigError
+    from stair_bench.harness.evaluate import recovery_table
+    from stair_bench.locks import exclusive
+    from stair_bench.paths import atomic_write
+    from stair_bench.workers import cap_workers, results
+
+    if trials < 1 or workers < 1 or not offsets or min(offsets) < 0:
+        raise ConfigError(f"--trials and --workers must be >= 1 and --offsets >= 0, got {trials}, {workers}, {offsets}")
+    run = Path(out) / f"scripted-{style}"
+    run.mkdir(parents=True, exist_ok=True)
+    jobs = [(t, style, s, m) for t in tasks for s in recovery_seeds(trials) for m in offsets]
+    rows: list = [None] * len(jobs)
+    with exclusive(run, "stair-bench eval --scripted"), tqdm(total=len(jobs), desc=f"scripted {style}",
+                                                             disable=not progress) as bar:  # fmt: skip
+        n = cap_workers(workers, len(jobs), "eval") if workers > 1 else 1
+        for i, r in results(_scripted_job, jobs, n, "eval", lambda: "no trials are kept (rerun)", ordered=False):
+            rows[i] = r
+            bar.update(1)
+        res = {"policy": f"scripted-{style}", "data": style, "profile": "scripted", "protocol": "recovery",
+               "trials": rows, "table": recovery_table(rows)}  # fmt: skip
+        path = run / "results_recovery.json"
+        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(res, indent=2)))
+    return path

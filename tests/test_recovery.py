@@ -1,0 +1,72 @@
+"""The recovery protocol: perturbed hand-overs where the scripted plan stops (issue 19)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from stair_bench.env import StairBenchEnv
+from stair_bench.harness import recovery
+from tests.task_helpers import PAPER_TASKS
+
+SEED = recovery.RECOVERY_SEED_BASE + 1
+
+
+@pytest.fixture(scope="module")
+def envs():
+    return {t: StairBenchEnv(t, obs_mode="state") for t in PAPER_TASKS}
+
+
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_the_handover_is_in_the_alignment_region_and_offsets_land_where_asked(task, envs):
+    env = envs[task]
+    nominal = recovery.start(env, SEED, 0)
+    assert env.task.in_alignment(env.data), task
+    assert nominal["measured_offset_m"] < 0.1 * recovery.start(env, SEED, 1)["offset_m"] + 1e-3
+    # two capture ranges (30 mm) put the small bowl on the large one's rim: it records 24 mm
+    for m in (1,) if task == "stack_bowls" else (1, 2):
+        r = recovery.start(env, SEED, m)
+        assert env.task.in_alignment(env.data), (task, m)
+        assert r["offset_m"] > 0
+        assert abs(r["measured_offset_m"] - r["offset_m"]) <= 0.1 * r["offset_m"], (task, m, r["measured_offset_m"])
+        assert abs(r["measured_rotation_rad"] - abs(r["rotation_rad"])) <= 0.1 * abs(r["rotation_rad"]) + 0.02
+
+
+def test_a_trial_is_a_function_of_seed_and_offset(envs):
+    env = envs["stack_lego"]
+    recovery._HANDOVERS.clear()
+    a = recovery.start(env, SEED, 2)  # computes the hand-over
+    qa = env.data.qpos.copy()
+    b = recovery.start(env, SEED, 2)  # restores it
+    assert a == b and np.array_equal(qa, env.data.qpos)
+    c = recovery.start(env, SEED + 1, 2)
+    assert c["direction"] != a["direction"]
+    assert recovery.start(env, SEED, 1)["direction"] == a["direction"]  # one direction per seed, every m
+
+
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_the_scripted_fluent_demonstrator_finishes_from_the_nominal_handover(task):
+    r = recovery.scripted_trial(task, "fluent", SEED, 0)
+    assert r["success"], (task, r["steps"], r["reached"])
+    assert r["steps"] <= recovery.recovery_horizon(task)
+
+
+def test_recovery_eval_writes_its_own_results_and_does_not_depend_on_workers(tmp_path):
+    from stair_bench.harness.evaluate import evaluate
+    from stair_bench.harness.train import train
+
+    run = train("baseline", "fluent", ["stack_bowls"], "smoke-state", tmp_path / "runs", tmp_path / "data", "cpu",
+                progress=False)  # fmt: skip
+    one = json.loads(evaluate(run, trials=1, device="cpu", progress=False, protocol="recovery",
+                              offsets=(0, 2)).read_text())  # fmt: skip
+    assert not (run / "results.json").exists()
+    (run / "trials.jsonl").unlink()
+    two = json.loads(evaluate(run, trials=1, device="cpu", progress=False, workers=2, protocol="recovery",
+                              offsets=(0, 2)).read_text())  # fmt: skip
+    assert one["trials"] == two["trials"]
+    assert [t["m"] for t in one["trials"]] == [0, 2] and one["protocol"] == "recovery"
+    assert {"direction", "rotation_rad", "measured_offset_m", "final_pose_error"} <= set(one["trials"][0])
+    assert set(one["table"]["overall"]) == {"0", "2"}
+    assert min(t["seed"] for t in one["trials"]) >= recovery.RECOVERY_SEED_BASE
