@@ -70,3 +70,14 @@ def test_recovery_eval_writes_its_own_results_and_does_not_depend_on_workers(tmp
     assert {"direction", "rotation_rad", "measured_offset_m", "final_pose_error"} <= set(one["trials"][0])
     assert set(one["table"]["overall"]) == {"0", "2"}
     assert min(t["seed"] for t in one["trials"]) >= recovery.RECOVERY_SEED_BASE
+
+
+def test_report_draws_the_recovery_curves_beside_the_tables(tmp_path):
+    from stair_bench.harness.recovery import evaluate_scripted
+    from stair_bench.harness.report import report
+
+    evaluate_scripted("fluent", ["stack_bowls"], 1, (0, 1), tmp_path / "runs", progress=False)
+    path = report(tmp_path / "runs")
+    text = path.read_text()
+    assert "## Recovery" in text and "| scripted:scripted-fluent/fluent | 1 |" in text
+    assert (path.parent / "recovery.png").stat().st_size > 10_000

@@ -41,11 +41,12 @@ def paper_results() -> dict[str, Any]:
     return json.loads(asset_path("paper_results.json").read_text())
 
 
-def collect(runs_dir: str | Path) -> dict[str, dict[str, Any]]:
-    """Cells keyed "profile:policy/data": pooled trials, runs, data files, results paths."""
+def collect(runs_dir: str | Path, name: str = "results.json", required: bool = True) -> dict[str, dict[str, Any]]:
+    """Cells keyed "profile:policy/data": pooled trials, runs, data files, results paths (of
+    every `name` below runs_dir: results.json, or the recovery protocol's results_recovery.json)."""
     runs_dir = Path(runs_dir)
-    paths = sorted(runs_dir.rglob("results.json"))
-    if not paths:
+    paths = sorted(runs_dir.rglob(name))
+    if not paths and required:
         raise ConfigError(f"{runs_dir}: no results.json below it; evaluate runs first (`stair-bench run` or `eval`)")
     cells: dict[str, dict[str, Any]] = {}
     for path in paths:
@@ -194,6 +195,67 @@ def plot_losses(cells: dict[str, dict], out: Path, title: str) -> bool:
     return bool(drawn)
 
 
+def recovery_rates(trials: list[dict]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Offset m -> cell_rates of its trials (per level, per task, overall)."""
+    return {str(m): cell_rates([t for t in trials if t["m"] == m]) for m in sorted({t["m"] for t in trials})}
+
+
+def recovery_section(cells: dict[str, dict], out: Path | None) -> list[str]:
+    """The recovery protocol: success by offset m (capture ranges) per row, levels and overall."""
+    rates = {key: recovery_rates(c["trials"]) for key, c in sorted(cells.items())}
+    offsets = sorted({m for r in rates.values() for m in r}, key=float)
+    lines = [
+        "## Recovery: success from hand-overs perturbed by m capture ranges",
+        "",
+        "Each trial starts where the fluent plan hands over (object held just short of the target), the object "
+        "moved by m capture ranges (and turned by up to m x half the angular tolerance); see "
+        "`stair_bench/harness/recovery.py`. Success rate, 95% Wilson interval, (successes/trials).",
+        "",
+    ]
+    cols = [*LEVELS, "overall"]
+    lines += ["| row | m | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for key, by_m in rates.items():
+        for m in offsets:
+            if m in by_m:
+                lines.append(f"| {key} | {m} | " + " | ".join(_fmt(by_m[m].get(c)) for c in cols) + " |")
+    lines.append("")
+    if out is not None:
+        plot_recovery(rates, out / "recovery.png")
+        lines += ["![Recovery curves](recovery.png)", ""]
+    return lines
+
+
+def plot_recovery(rates: dict[str, dict], out: Path) -> None:
+    """Success vs m with Wilson intervals: a panel per level and overall, a line per row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stair_bench.paths import atomic_write
+
+    cols = [*LEVELS, "overall"]
+    fig, axes = plt.subplots(1, len(cols), figsize=(3.0 * len(cols), 3.2), sharey=True)
+    for ax, col in zip(axes, cols, strict=True):
+        for key, by_m in rates.items():
+            ms = [m for m in sorted(by_m, key=float) if by_m[m].get(col) and by_m[m][col]["n"]]
+            if not ms:
+                continue
+            r = [by_m[m][col] for m in ms]
+            y = [100 * x["rate"] for x in r]
+            err = [[max(0.0, v - 100 * x["lo"]) for v, x in zip(y, r, strict=True)],
+                   [max(0.0, 100 * x["hi"] - v) for v, x in zip(y, r, strict=True)]]  # fmt: skip
+            ax.errorbar([float(m) for m in ms], y, yerr=err, marker="o", capsize=2, label=key.split(":", 1)[1])
+        ax.set_title(col, fontsize=9)
+        ax.set_xlabel("offset m [capture ranges]")
+        ax.set_ylim(-3, 103)
+    axes[0].set_ylabel("success [%]")
+    axes[-1].legend(fontsize=6)
+    fig.tight_layout()
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    plt.close(fig)
+
+
 def plot_levels(entries: list[tuple[str, dict, dict]], out: Path, title: str) -> None:
     """Grouped bars per level: simulated rate with its Wilson interval, the paper's as a mark."""
     import matplotlib
@@ -288,7 +350,8 @@ def report(
     runs_dir = Path(runs_dir)
     out = Path(out) if out else runs_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
-    cells = collect(runs_dir)
+    recovery = collect(runs_dir, "results_recovery.json", required=False)
+    cells = collect(runs_dir, required=not recovery)
     if data_dir is not None:
         from stair_bench.demos.generate import output_path
 
@@ -392,6 +455,9 @@ def report(
                 if points:
                     plot_alpha_success(points, paper, out / f"alpha_success_{profile}.png")
                     lines += [f"![Fig. 1-style: alpha vs baseline success](alpha_success_{profile}.png)", ""]
+    if recovery:
+        lines += recovery_section(recovery, out if figures else None)
+        summary["recovery"] = {k: recovery_rates(c["trials"]) for k, c in recovery.items()}
     path = out / "report.md"
     atomic_write(path, lambda tmp: Path(tmp).write_text("\n".join(lines)))
     atomic_write(out / "report.json", lambda tmp: Path(tmp).write_text(json.dumps(summary, indent=2)))
