@@ -57,16 +57,23 @@ class TemporalEnsemble:
         return (w[:, None] * preds).sum(0) / w.sum()
 
 
+_ENVS: dict[tuple, StairBenchEnv] = {}  # per process: building one costs ~0.5 s, a reset ~10 ms
+
+
 def make_env(task: str, profile: Profile, video: bool = False) -> StairBenchEnv:
-    """The env a run's trials use: its track's observations, images and cameras."""
+    """The env a run's trials use (its track's observations, images and cameras), built once
+    per process and reset by every trial: `reset(seed)` restores everything a trial reads."""
     track = profile.observation
-    return StairBenchEnv(
-        task,
-        obs_mode=track["mode"],
-        image_size=track["image_size"],
-        cameras=tuple(track["cameras"]),
-        render_mode="rgb_array" if video else None,
-    )
+    key = (task, track["mode"], track["image_size"], tuple(track["cameras"]), video)
+    if key not in _ENVS:
+        _ENVS[key] = StairBenchEnv(
+            task,
+            obs_mode=track["mode"],
+            image_size=track["image_size"],
+            cameras=tuple(track["cameras"]),
+            render_mode="rgb_array" if video else None,
+        )
+    return _ENVS[key]
 
 
 def rollout(
@@ -85,7 +92,6 @@ def rollout(
         env.task.max_episode_steps if profile.max_steps is None else min(profile.max_steps, env.task.max_episode_steps)
     )
     out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
-    env.close()
     return {"task": task, "level": env.task.level, "seed": seed, **out}
 
 

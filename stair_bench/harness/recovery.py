@@ -4,9 +4,11 @@ Full episodes mix alignment with everything else (transport, grasping, drift ove
 steps). A recovery trial isolates it: the task's scripted fluent plan carries the object to
 the hand-over (`demos/handover.py`), the object is moved physically by m capture ranges (and
 turned by up to m x half the angular tolerance), and the policy takes over for
-`recovery_horizon(task)` steps: twice the mean alignment length of the task's deliberate
-demos (measured with `stair-bench stats` on 30 seeds per task, README's demonstrations table),
-so a policy has the time a careful demonstrator takes, twice over.
+`recovery_horizon(task)` steps: the mean alignment length of the task's deliberate demos
+(measured with `stair-bench stats` on 30 seeds per task, README's demonstrations table), the
+time a careful demonstrator takes from the same point with its offset-and-retry; the scripted
+fluent plan needs 20-60 of them. (Twice that made a failing trial cost 0.7 of a full trial;
+once keeps a trial near a quarter.)
 
 Seeds are `RECOVERY_SEED_BASE + k`, disjoint from the generators' (< 10^8) and from the full
 protocol's (10^9 + k). Trial (seed, m) is a function of both alone: the hand-over of a seed
@@ -41,7 +43,7 @@ def recovery_seeds(trials: int) -> list[int]:
 
 
 def recovery_horizon(task: str) -> int:
-    return 2 * DELIBERATE_ALIGNMENT_FRAMES.get(task, 250)
+    return DELIBERATE_ALIGNMENT_FRAMES.get(task, 250)
 
 
 _HANDOVERS: dict[tuple[str, int], tuple[np.ndarray, object]] = {}  # per process: (task, seed) -> state
@@ -113,7 +115,6 @@ def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, pro
     obs = env.observation()
     horizon = recovery_horizon(task) if profile.max_steps is None else min(profile.max_steps, recovery_horizon(task))
     out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
-    env.close()
     return {"task": task, "level": env.task.level, "seed": seed, **out, "protocol": "recovery", **record}
 
 
