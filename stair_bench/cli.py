@@ -77,11 +77,13 @@ def _tasks_arg(name: str) -> list[str]:
 def cmd_generate(args: argparse.Namespace) -> None:
     from stair_bench.demos.generate import generate
     from stair_bench.demos.styles import get_style
+    from stair_bench.robot import load_piper_spec
 
     get_style(args.style)
     tasks = _tasks_arg(args.task)
     if args.episodes < 1 or args.workers < 1 or args.image_size < 16:
         raise ConfigError("--episodes and --workers must be >= 1 and --image-size >= 16")
+    load_piper_spec()  # a missing robot model fails here, before any folder or progress bar
     for task in tasks:
         path = generate(
             task,

@@ -42,6 +42,12 @@ def presets_dir() -> pathlib.Path:
     return pathlib.Path(__file__).resolve().parents[1] / "policies"
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> None:
     """Call `write(tmp)` and move tmp onto `path`, so readers never see a half-written file.
 
@@ -54,6 +60,7 @@ def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> N
     tmp_path = pathlib.Path(tmp)
     try:
         write(tmp_path)
+        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes it 0600; the file is the user's, as open() makes it
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)

@@ -21,3 +21,15 @@ def private_cache(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
     cache = tmp_path_factory.mktemp("stair_bench_cache")
     os.environ["STAIR_BENCH_CACHE"] = str(cache)
     return cache
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """One clear failure when the robot model is not reachable, instead of every model test
+    paying the downloader's retries before its own error."""
+    from stair_bench.errors import ModelNotFoundError
+    from stair_bench.robot import load_piper_spec
+
+    try:
+        load_piper_spec()
+    except ModelNotFoundError as e:
+        pytest.exit(f"stair-bench tests need the PiPER model: {e}", returncode=4)

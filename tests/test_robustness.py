@@ -237,3 +237,14 @@ def test_other_data_with_the_same_header_is_another_run(tmp_path, smoke_run):
         f["data/demo_0/actions"][0] += 0.01  # the same generator header, other content
     other = train("baseline", "fluent", [TASK], "smoke", smoke_run.parent, tmp_path / "data", "cpu", progress=False)
     assert other != smoke_run
+
+
+def test_files_are_written_with_the_users_umask(tmp_path):
+    from stair_bench.paths import atomic_write
+
+    old = os.umask(0o022)
+    try:
+        atomic_write(tmp_path / "a.json", lambda tmp: tmp.write_text("{}"))
+        assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(old)

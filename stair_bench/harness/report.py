@@ -282,7 +282,9 @@ def plot_levels(entries: list[tuple[str, dict, dict]], out: Path, title: str) ->
             max(0.0, 100 * sim[c]["hi"] - v) if sim.get(c) and sim[c]["n"] else 0
             for v, c in zip(vals, cols, strict=True)
         ]
-        ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=f"{name} (sim)")
+        bars = ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=f"{name} (sim)")
+        # a 0% bar has no height: a tick at its value keeps it visible
+        ax.scatter(pos, vals, marker="_", s=120, color=bars.patches[0].get_facecolor(), zorder=3)
         marks = [paper.get(c, np.nan) for c in cols]
         ax.scatter(pos, marks, marker="D", s=14, facecolor="white", edgecolor="k", zorder=3)
     ax.scatter([], [], marker="D", s=14, facecolor="white", edgecolor="k", label="paper (real robot)")
@@ -381,6 +383,9 @@ def report(
         rates = {name: cell_rates(c["trials"]) for name, c in named.items()}
         summary[profile] = rates
         lines += [f"## Profile `{profile}`", ""]
+        if profile.startswith("smoke"):
+            lines += ["> The smoke profiles are plumbing checks (a few training steps, a trial or two per task): "
+                      "their numbers say the harness runs end to end, nothing about the methods.", ""]  # fmt: skip
         for name, c in sorted(named.items()):
             steps = ", ".join(str(s) for s in sorted(c["train_steps"], key=str))
             lines.append(f"- {name}: {len(c['runs'])} run(s), {steps} training steps; encoder: {c['encoder']}")
