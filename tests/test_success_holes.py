@@ -25,13 +25,14 @@ def solved(task: str, seed: int):
 
 @pytest.mark.parametrize("task", RELEASED_TASKS)
 @pytest.mark.parametrize("side", ["left", "right"])
-def test_a_part_still_touched_by_either_gripper_is_not_released(task, side, monkeypatch):
+@pytest.mark.parametrize("link", ["link8", "link6"])
+def test_a_part_still_touched_by_either_gripper_is_not_released(task, side, link, monkeypatch):
     """Success ends released: a finger of *either* arm on the part at the goal is no success
-    (only the right arm's fingers counted before)."""
+    (only the right arm's fingers counted before), nor the palm (link6) it leans on."""
     env = solved(task, seed=21)
-    finger = next(iter(env.robot.finger_bodies[side]))
+    body = env.model.body(f"{side}/{link}").id
     real = ContactProbe.touching
-    monkeypatch.setattr(ContactProbe, "touching", lambda self, data: real(self, data) | {finger})
+    monkeypatch.setattr(ContactProbe, "touching", lambda self, data: real(self, data) | {body})
     assert not env.task.evaluate(env.data).success
 
 

@@ -95,8 +95,9 @@ class Task(abc.ABC):
         """Resolve names to ids once, after compiling. Subclasses extend it, calling super()."""
         self.model = model
         self.robot = robot
-        # a part is released only when no finger of either arm touches it
-        self.all_fingers = frozenset(robot.finger_bodies["left"]) | frozenset(robot.finger_bodies["right"])
+        # a part is released only when no body of either arm touches it: fingers, palm or links
+        # (a part left leaning on a hand is held by it)
+        self.arm_bodies = frozenset(b for bodies in robot.bodies.values() for b in bodies)
         self.body_id = {n: model.body(n).id for n in self.objects}
         self.qpos_adr = {n: free_joint_qpos(model, n) for n in self.objects}
         self._dof_adr = {n: int(model.jnt_dofadr[model.body_jntadr[b]]) for n, b in self.body_id.items()}

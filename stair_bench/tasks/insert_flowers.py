@@ -17,7 +17,7 @@ Randomisation
     y in [-0.18, -0.12] m. The flower starts in the holder and leans to rest during reset.
 Success
     The stem's bottom is at least 30 mm below the top of the neck, its axis passes through
-    the bore, tilt < 15 deg, the flower is at rest, no finger of either arm touches it, and the vase
+    the bore, tilt < 15 deg, the flower is at rest, no part of either arm touches it, and the vase
     stands (its axis within 10 deg of vertical).
 Alignment phase
     The stem's bottom is within 25 mm (horizontally) of the neck's axis and less than 40 mm
@@ -151,7 +151,7 @@ class InsertFlowers(Task):
         }
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
-        released = not (self.all_fingers & self._contacts.touching(data))
+        released = not (self.arm_bodies & self._contacts.touching(data))
         speed = self.speed(data, "flower")
         cond = {
             "inserted": self._inserted(data),

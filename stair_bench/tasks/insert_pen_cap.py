@@ -17,7 +17,7 @@ Randomisation
     y in [-0.20, -0.14] m; both at any yaw. The pen leans to rest in its cup during reset.
 Success
     The cap is on the pen: the pen's end inside the bore, between 15 mm of overlap and the
-    bore's 35 mm depth, axes within 5 deg; no finger of either arm touches the cap and it is
+    bore's 35 mm depth, axes within 5 deg; no part of either arm touches the cap and it is
     at rest on the pen.
 Alignment phase
     The cap's mouth is within 25 mm (across the pen axis) and 40 mm (along it) of the pen's
@@ -154,7 +154,7 @@ class InsertPenCap(Task):
         cond = {
             "overlap": overlap >= OVERLAP,
             "coaxial": bool(self._axis_angle(data) < COAXIAL_TOL),
-            "released": not (self.all_fingers & self._cap_contacts.touching(data)),
+            "released": not (self.arm_bodies & self._cap_contacts.touching(data)),
             "at_rest": float(np.linalg.norm(relative)) < REST_SPEED,
         }
         return Evaluation(all(cond.values()), cond)

@@ -15,7 +15,7 @@ Randomisation
     [0.26, 0.34] m, y in [-0.37, -0.31] m; both at any yaw (they are round).
 Success
     The small bowl rests flat inside the large one (its bottom on the large floor, centres
-    within 15 mm, tilt < 8 deg, speed < 1 cm/s), and the right gripper no longer touches it.
+    within 15 mm, tilt < 8 deg, speed < 1 cm/s), and no part of either arm touches it.
 Alignment phase
     The small bowl is off the table and within 60 mm (horizontally) and 70 mm (above its
     resting height) of its goal in the large bowl, or touching the large bowl.
@@ -133,7 +133,7 @@ class StackBowls(Task):
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
         touching = self._contacts.touching(data)
-        released = not (self.all_fingers & touching)
+        released = not (self.arm_bodies & touching)
         speed = self.speed(data, "small_bowl")
         upright = tilt_angle(data.xmat[self._large].reshape(3, 3)) < TILT_TOL_RAD
         cond = {

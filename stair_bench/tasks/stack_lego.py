@@ -17,7 +17,7 @@ Randomisation
     [0.26, 0.34] m, y in [-0.38, -0.32] m, yaw +-30 deg.
 Success
     The loose brick sits flush on the base (bottom within 1 mm of the base's top, tilt < 3
-    deg, yaw within 15 deg of a quarter turn, centres within 2.5 mm), at rest, no finger of
+    deg, yaw within 15 deg of a quarter turn, centres within 2.5 mm), at rest, no part of
     either arm touches it, and the base stands (within 10 deg of upright: an upturned assembly
     is no success).
 Alignment phase
@@ -176,7 +176,7 @@ class StackLego(Task):
         return {"grasped": self._fingers <= touching, "contact": self._base in touching, "seated": self._flush(data)}
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
-        released = not (self.all_fingers & self._contacts.touching(data))
+        released = not (self.arm_bodies & self._contacts.touching(data))
         speed = self.speed(data, "lego_brick")
         cond = {
             "seated": self._flush(data),
