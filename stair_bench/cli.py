@@ -149,7 +149,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
             raise ConfigError(
                 "scripted reference rows are scripted-fluent or scripted-deliberate, with --protocol recovery"
             )
-        path = evaluate_scripted(style, task_names(args.tasks), args.trials or 20, offsets, args.out, args.workers)
+        trials = 20 if args.trials is None else args.trials
+        path = evaluate_scripted(style, task_names(args.tasks), trials, offsets, args.out, args.workers)
     else:
         path = evaluate(args.checkpoint, args.trials, args.device, args.video, workers=args.workers,
                         execution=args.execution, protocol=args.protocol, offsets=offsets)  # fmt: skip
@@ -200,7 +201,7 @@ def _train_args(p: argparse.ArgumentParser) -> None:
 def _folders(args: argparse.Namespace) -> tuple[str, str]:
     """(runs folder, data folder): demos go beside the runs when --out names another place."""
     out = args.out or "runs"
-    return out, args.data_dir or ("data" if args.out is None else str(Path(args.out) / "data"))
+    return out, args.data_dir or ("data" if out == "runs" else str(Path(out) / "data"))
 
 
 def cmd_view(args: argparse.Namespace) -> None:
@@ -293,8 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--protocol", default="full", help="full (whole episodes) or recovery (perturbed hand-overs)")
     p.add_argument("--offsets", default="0,1,2,3", help="recovery: offsets in capture ranges")
-    p.add_argument("--tasks", nargs="+", help="with --scripted: task names (default: the six paper tasks)")
-    p.add_argument("--out", default="runs", help="with --scripted: where its reference row goes")
+    p.add_argument("--tasks", nargs="+", help="with scripted-*: task names (default: the six paper tasks)")
+    p.add_argument("--out", default="runs", help="with scripted-*: where its reference row goes")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("run", help="generate the data if missing, train, evaluate, print the table")

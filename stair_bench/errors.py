@@ -26,8 +26,12 @@ class UnknownNameError(StairBenchError, LookupError):
         close = difflib.get_close_matches(name, valid, n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
         super().__init__(f"Unknown {kind} {name!r}.{hint} Valid {kind}s: {', '.join(valid)}.")
+        self.kind = kind
         self.name = name
         self.valid = valid
+
+    def __reduce__(self):  # rebuilt from its arguments when a worker process sends it back
+        return (self.__class__, (self.kind, self.name, self.valid))
 
 
 class ShapeError(StairBenchError, ValueError):

@@ -48,3 +48,15 @@ def exclusive(output: str | os.PathLike, what: str = "") -> Iterator[Path]:
         yield path
     finally:
         os.close(fd)  # releases the flock; the file stays (removing it would race a new holder)
+
+
+def wait_for(output: str | os.PathLike) -> None:
+    """Block until no process holds `output`'s lock (another run generating the data a run needs)."""
+    path = lock_path(Path(output))
+    if not path.exists():
+        return
+    fd = os.open(path, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+    finally:
+        os.close(fd)

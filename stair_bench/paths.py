@@ -42,10 +42,13 @@ def presets_dir() -> pathlib.Path:
     return pathlib.Path(__file__).resolve().parents[1] / "policies"
 
 
-def _umask() -> int:
-    mask = os.umask(0)
+def _read_umask() -> int:
+    mask = os.umask(0)  # read once, at import: setting it even briefly would race other threads' files
     os.umask(mask)
     return mask
+
+
+_UMASK = _read_umask()
 
 
 def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> None:
@@ -60,7 +63,7 @@ def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> N
     tmp_path = pathlib.Path(tmp)
     try:
         write(tmp_path)
-        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes it 0600; the file is the user's, as open() makes it
+        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes it 0600; the file is the user's, as open() makes it
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)

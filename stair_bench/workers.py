@@ -53,27 +53,44 @@ def results(
         for i, job in enumerate(jobs):
             yield i, fn(job)
         return
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=initializer,
-                             initargs=initargs) as pool:  # fmt: skip
-        futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
-        try:
-            if ordered:
-                for future, i in futures.items():
-                    yield i, future.result()
-            else:
-                pending = set(futures)
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in done:
-                        yield futures[future], future.result()
-        except BrokenProcessPool:
-            dead = [f"PID {p.pid} (exit code {p.exitcode})" for p in getattr(pool, "_processes", {}).values()
-                    if p.exitcode not in (None, 0)]  # fmt: skip
-            who = ", ".join(dead) or "a worker"
-            raise WorkerDiedError(
-                f"{what}: worker {who} died (killed, or out of memory); {kept()}. Run the same command again to "
-                "continue, with fewer --workers if memory is short"
-            ) from None
-        finally:
-            for future in futures:
-                future.cancel()
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=initializer, initargs=initargs)
+    futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
+    processes = list(getattr(pool, "_processes", {}).values())  # started by the first submits
+    clean = False
+    try:
+        if ordered:
+            for future, i in futures.items():
+                yield i, future.result()
+        else:
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for future in done:
+                    yield futures[future], future.result()
+        clean = True
+    except BrokenProcessPool as e:
+        who = _who_died(processes, e)
+        raise WorkerDiedError(
+            f"{what}: {who} (killed, or out of memory); {kept()}. Run the same command again to continue, "
+            "with fewer --workers if memory is short"
+        ) from None
+    finally:
+        if clean:
+            pool.shutdown(wait=True)
+        else:  # an error, Ctrl-C or a consumer that stopped early: do not wait for queued jobs
+            pool.shutdown(wait=False, cancel_futures=True)
+            for p in processes:
+                if p.is_alive():
+                    p.terminate()
+
+
+def _who_died(processes: list, error: BaseException) -> str:
+    """The worker(s) that ended on their own (not the siblings the pool then terminated)."""
+    if error.__cause__ is not None and "unpickl" in str(error.__cause__).lower():
+        return f"a worker's result could not be read back ({error.__cause__})"
+    for p in processes:
+        p.join(timeout=1.0)
+    dead = [p for p in processes if p.exitcode not in (None, 0, -15)]
+    if not dead:
+        return "a worker died"
+    return "worker " + ", ".join(f"PID {p.pid} (exit code {p.exitcode})" for p in dead) + " died"

@@ -61,8 +61,7 @@ def test_recovery_eval_writes_its_own_results_and_does_not_depend_on_workers(tmp
                 progress=False)  # fmt: skip
     one = json.loads(evaluate(run, trials=1, device="cpu", progress=False, protocol="recovery",
                               offsets=(0, 2)).read_text())  # fmt: skip
-    assert not (run / "results.json").exists()
-    (run / "trials.jsonl").unlink()
+    assert not (run / "results.json").exists() and not (run / "trials.jsonl").exists()
     two = json.loads(evaluate(run, trials=1, device="cpu", progress=False, workers=2, protocol="recovery",
                               offsets=(0, 2)).read_text())  # fmt: skip
     assert one["trials"] == two["trials"]

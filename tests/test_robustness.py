@@ -119,7 +119,9 @@ def _square_or_die(x: int) -> int:
 def test_a_killed_worker_is_told_in_one_line_not_waited_for():
     got = []
     t0 = time.time()
-    with pytest.raises(WorkerDiedError, match=r"worker .*died \(killed, or out of memory\); kept 1\. Run the same"):
+    with pytest.raises(
+        WorkerDiedError, match=r"worker PID \d+ \(exit code -9\) died \(killed, or out of memory\); kept"
+    ):
         for i, r in results(_square_or_die, [1, 2, 3, 4, 5, 6], 2, "test", lambda: f"kept {len(got)}"):
             got.append((i, r))
             if len(got) == 1:
@@ -208,8 +210,8 @@ def test_a_killed_eval_keeps_its_trials_and_the_rerun_finishes_only_the_rest(smo
     monkeypatch.setattr(ev, "_trial", lambda job: (ran.append(job[3]), real(job))[1])
     path = ev.evaluate(smoke_run, trials=4, device="cpu", progress=False)
     assert len(ran) == 2  # only the two missing trials
+    assert not (smoke_run / ev.JOURNAL).exists()  # resume-only: gone once results.json is in
     resumed = json.loads(path.read_text())["trials"]
-    (smoke_run / ev.JOURNAL).unlink()
     fresh = json.loads(ev.evaluate(smoke_run, trials=4, device="cpu", progress=False).read_text())["trials"]
     assert resumed == fresh
 
@@ -248,3 +250,16 @@ def test_files_are_written_with_the_users_umask(tmp_path):
         assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
     finally:
         os.umask(old)
+
+
+def test_an_error_raised_in_a_worker_reaches_the_caller_as_itself():
+    from stair_bench.errors import UnknownNameError
+
+    with pytest.raises(UnknownNameError, match="Unknown task 'nope'"):
+        list(results(_unknown_task, [1, 2], 2, "test", lambda: "nothing"))
+
+
+def _unknown_task(_: int) -> None:
+    from stair_bench.errors import UnknownNameError
+
+    raise UnknownNameError("task", "nope", ["stack_bowls"])

@@ -121,6 +121,9 @@ class DemoWriter:
         self.failed_seeds: list[int] = []
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._remove_temporaries()
+        packed = self.parts / "packed.h5"
+        if not self.path.exists() and packed.exists():  # killed after `_unpack` moved it, before the index
+            os.replace(packed, self.path)
         if self.path.exists():
             self._resume()
         self._adopt_parts()

@@ -24,6 +24,7 @@ from stair_bench.demos.demonstrator import STATE_SPEC, _shared_ik, execute
 from stair_bench.demos.servo import TcpServo
 from stair_bench.demos.styles import StyledEpisode, get_style
 from stair_bench.env import StairBenchEnv
+from stair_bench.errors import StairBenchError
 from stair_bench.geometry import body_pose
 from stair_bench.tasks.plan import ALIGN_SPEED, HZ, Insertion, Segment, held_tcp, travel
 
@@ -31,7 +32,7 @@ SETTLE_STEPS = 30  # control steps held after the perturbation, before it is mea
 PERTURB_LIFT = 0.02  # [m] backed off along the approach for the sideways move
 
 
-class NoHandoverError(RuntimeError):
+class NoHandoverError(StairBenchError):
     """The scripted plan failed before its hand-over (a seed the demonstrator cannot do)."""
 
 

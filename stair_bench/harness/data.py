@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ from stair_bench.data.store import parts_dir
 from stair_bench.demos.generate import generate, generator_header, output_path
 from stair_bench.errors import ConfigError
 from stair_bench.harness.config import Profile
+from stair_bench.locks import LockedError, wait_for
 
 DATA_CONDITIONS = ("fluent", "deliberate")
 
@@ -50,8 +52,14 @@ def ensure_data(tasks: Sequence[str], style: str, profile: Profile, out: Path, p
                     raise ConfigError(f"{path} records no privileged state (an older file); {fix}")
                 count = len(f)
         if count < profile.episodes or parts_dir(path).exists():
-            generate(task, style, profile.episodes, out=out, image_size=obs["image_size"], workers=default_workers(),
-                     progress=progress, cameras=cameras)  # fmt: skip
+            try:
+                generate(task, style, profile.episodes, out=out, image_size=obs["image_size"],
+                         workers=default_workers(), progress=progress, cameras=cameras)  # fmt: skip
+            except LockedError as e:  # another run is generating it: wait, then take what it made
+                print(f"{e}; waiting for it", file=sys.stderr)
+                wait_for(path)
+                generate(task, style, profile.episodes, out=out, image_size=obs["image_size"],
+                         workers=default_workers(), progress=progress, cameras=cameras)  # fmt: skip
         paths.append(path)
     return paths
 

@@ -205,19 +205,21 @@ def evaluate(
     if protocol == "recovery" and (not offsets or min(offsets) < 0):
         raise ConfigError(f"--offsets must be capture-range multiples >= 0, got {list(offsets)}")
     ck = str(checkpoint)
+    offsets = tuple(int(m) if float(m).is_integer() else float(m) for m in offsets)  # 1 and 1.0: one column
     if protocol == "full":
         jobs = [(ck, device, t, s, video, execution, None) for t in spec.tasks for s in eval_seeds(trials)]
     else:  # a seed's offsets side by side: a worker computes its hand-over once
         jobs = [(ck, device, t, s, video, execution, m) for t in spec.tasks for s in recovery_seeds(trials)
                 for m in offsets]  # fmt: skip
-    key = {"config_hash": spec.hash, "step": step, "execution": execution, "protocol": protocol}
+    key = {"config_hash": spec.hash, "step": step, "execution": execution, "protocol": protocol, "video": video}
     with exclusive(run, "stair-bench eval"):
         results = _run_trials(jobs, run / JOURNAL, key, workers, progress)
         path = _write_results(run, spec, step, execution, results, protocol)
+        (run / JOURNAL).unlink(missing_ok=True)  # resume-only: a later eval rolls out again
     return path
 
 
-JOURNAL = "trials.jsonl"  # each finished trial as it lands: a killed eval resumes from it
+JOURNAL = "trials.jsonl"  # each finished trial as it lands: a killed eval resumes from it (removed when done)
 PROTOCOLS = ("full", "recovery")
 
 

@@ -22,7 +22,7 @@ import itertools
 
 import numpy as np
 
-from stair_bench.demos.handover import Handover, perturb, perturbation, restore, run_to_handover
+from stair_bench.demos.handover import Handover, NoHandoverError, perturb, perturbation, restore, run_to_handover
 from stair_bench.env import StairBenchEnv
 
 RECOVERY_SEED_BASE = 1_500_000_000
@@ -66,12 +66,20 @@ def start(env: StairBenchEnv, seed: int, m: float) -> dict:
 def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
     """A reference row: the scripted demonstrator in `style` finishing from the perturbed
     hand-over (its plan goes on from where it stopped, closed-loop on the object's pose)."""
-    from stair_bench.demos.demonstrator import execute
+    from stair_bench.demos.demonstrator import _shared_ik, execute
+    from stair_bench.demos.servo import TcpServo
 
     env = StairBenchEnv(task, obs_mode="state")
-    h: Handover = run_to_handover(env, seed, style)
+    try:
+        h: Handover = run_to_handover(env, seed, style)
+    except NoHandoverError as e:
+        env.close()
+        return {"task": task, "level": env.task.level, "seed": seed, "m": m, "protocol": "recovery",
+                "handover_failed": str(e), "success": False, "steps": 0, "reached": {}}  # fmt: skip
+    restore(env, h.state)  # as a policy trial starts: the saved hand-over, a fresh servo
     spec = perturbation(h.insertion, m, seed)
-    record = {**spec, **perturb(env, h.insertion, spec, h.servo)}
+    servo = TcpServo(env, ik=_shared_ik())
+    record = {**spec, **perturb(env, h.insertion, spec, servo)}
     horizon = recovery_horizon(task)
     steps, success = 0, False
     reached = dict.fromkeys([*env.task.key_conditions(env.data), "alignment"], False)
@@ -88,7 +96,6 @@ def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
         if result[2] or steps >= horizon:
             raise _Done
 
-    servo = h.servo
     servo.on_step = count
     try:
         for seg in itertools.chain([h.first], h.plan):  # lazily: each segment reads the scene as it is
@@ -111,7 +118,11 @@ def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, pro
     from stair_bench.harness.evaluate import drive, make_env
 
     env = make_env(task, profile, video)
-    record = start(env, seed, m)
+    try:
+        record = start(env, seed, m)
+    except NoHandoverError as e:  # the demonstrator failed this seed before the hand-over: recorded, no trial
+        return {"task": task, "level": env.task.level, "seed": seed, "m": m, "protocol": "recovery",
+                "handover_failed": str(e), "success": False, "steps": 0, "reached": {}, "_frames": []}  # fmt: skip
     obs = env.observation()
     horizon = recovery_horizon(task) if profile.max_steps is None else min(profile.max_steps, recovery_horizon(task))
     out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)

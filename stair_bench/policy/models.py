@@ -87,7 +87,7 @@ def weighted_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torc
 def observation_encoder(cfg: ModelConfig) -> str:
     """What `describe` says of the observation encoder of a config's track."""
     if cfg.observation == "state":
-        return "observation: privileged state, an MLP per slot"
+        return "observation: privileged state, a token per slot and a scene token (MLPs, std floor 1 cm)"
     return "observation: CNN + GroupNorm per camera, from scratch"
 
 
