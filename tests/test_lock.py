@@ -63,10 +63,8 @@ def test_inserted_key_turned_opens_the_lock():
     assert env.task.evaluate(env.data).success
     settle(env, 1.0)  # let go, the cylinder springs back: the shackle stays open
     m = env.task.mechanism(env.data)
-    assert m["shackle"] >= 0.008 and m["cylinder"] < np.deg2rad(20)
-    # the success was the moment of opening (an episode ends there); a lock whose cylinder
-    # stands at rest is no proof that a key turned it
-    assert not env.task.evaluate(env.data).conditions["cylinder_turned"]
+    assert m["shackle"] >= 0.008 and np.deg2rad(5) < m["cylinder"] < np.deg2rad(20)
+    assert env.task.evaluate(env.data).success  # open, the key in, the cam resting on the risen foot
 
 
 def _hammer(env, seconds: float, seed: int, force: float, torque: float) -> bool:

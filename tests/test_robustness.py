@@ -110,9 +110,9 @@ def test_a_demonstrator_that_fails_slot_after_slot_stops_with_the_reason(tmp_pat
 
 # --- worker processes ---------------------------------------------------------------------------
 def _square_or_die(x: int) -> int:
-    if x == 3:
+    if x < 0:
+        time.sleep(1.0)  # the finished jobs' results are read before the kill
         os.kill(os.getpid(), signal.SIGKILL)  # as an OOM kill would
-    time.sleep(0.05)
     return x * x
 
 
@@ -122,12 +122,10 @@ def test_a_killed_worker_is_told_in_one_line_not_waited_for():
     with pytest.raises(
         WorkerDiedError, match=r"worker PID \d+ \(exit code -9\) died \(killed, or out of memory\); kept"
     ):
-        for i, r in results(_square_or_die, [1, 2, 3, 4, 5, 6], 2, "test", lambda: f"kept {len(got)}"):
+        for i, r in results(_square_or_die, [1, 2, -1, 4, 5, 6], 2, "test", lambda: f"kept {len(got)}"):
             got.append((i, r))
-            if len(got) == 1:
-                time.sleep(0.5)  # the killed job's worker dies meanwhile
-    assert time.time() - t0 < 60
-    assert got[0] == (0, 1)
+    assert time.time() - t0 < 60  # told, not waited for (multiprocessing.Pool hung here)
+    assert got[:2] == [(0, 1), (1, 4)]
 
 
 def test_workers_are_capped_at_the_jobs_and_cores_with_a_note(capsys):

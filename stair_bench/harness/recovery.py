@@ -4,11 +4,11 @@ Full episodes mix alignment with everything else (transport, grasping, drift ove
 steps). A recovery trial isolates it: the task's scripted fluent plan carries the object to
 the hand-over (`demos/handover.py`), the object is moved physically by m capture ranges (and
 turned by up to m x half the angular tolerance), and the policy takes over for
-`recovery_horizon(task)` steps: the mean alignment length of the task's deliberate demos
-(measured with `stair-bench stats` on 30 seeds per task, README's demonstrations table), the
-time a careful demonstrator takes from the same point with its offset-and-retry; the scripted
-fluent plan needs 20-60 of them. (Twice that made a failing trial cost 0.7 of a full trial;
-once keeps a trial near a quarter.)
+`recovery_horizon(task)` steps: twice the mean alignment length of the task's deliberate demos
+(measured with `stair-bench stats` on 30 seeds per task, README's demonstrations table). Once
+is not enough: a deliberate demonstrator redoing its approach from the hand-over takes about
+that long (open_lock: 321 steps against a mean of 283), so a shorter horizon would cut off the
+careful behaviour the protocol is there to reward.
 
 Seeds are `RECOVERY_SEED_BASE + k`, disjoint from the generators' (< 10^8) and from the full
 protocol's (10^9 + k). Trial (seed, m) is a function of both alone: the hand-over of a seed
@@ -24,6 +24,7 @@ import numpy as np
 
 from stair_bench.demos.handover import Handover, NoHandoverError, perturb, perturbation, restore, run_to_handover
 from stair_bench.env import StairBenchEnv
+from stair_bench.harness.rollout import drive, make_env, table
 
 RECOVERY_SEED_BASE = 1_500_000_000
 OFFSETS = (0, 1, 2, 3)
@@ -43,7 +44,7 @@ def recovery_seeds(trials: int) -> list[int]:
 
 
 def recovery_horizon(task: str) -> int:
-    return DELIBERATE_ALIGNMENT_FRAMES.get(task, 250)
+    return 2 * DELIBERATE_ALIGNMENT_FRAMES.get(task, 250)
 
 
 _HANDOVERS: dict[tuple[str, int], tuple[np.ndarray, object]] = {}  # per process: (task, seed) -> state
@@ -66,8 +67,7 @@ def start(env: StairBenchEnv, seed: int, m: float) -> dict:
 def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
     """A reference row: the scripted demonstrator in `style` finishing from the perturbed
     hand-over (its plan goes on from where it stopped, closed-loop on the object's pose)."""
-    from stair_bench.demos.demonstrator import _shared_ik, execute
-    from stair_bench.demos.servo import TcpServo
+    from stair_bench.demos.demonstrator import execute
 
     env = StairBenchEnv(task, obs_mode="state")
     try:
@@ -76,9 +76,12 @@ def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
         env.close()
         return {"task": task, "level": env.task.level, "seed": seed, "m": m, "protocol": "recovery",
                 "handover_failed": str(e), "success": False, "steps": 0, "reached": {}}  # fmt: skip
-    restore(env, h.state)  # as a policy trial starts: the saved hand-over, a fresh servo
+    # The plan's own servo moves the object and goes on: a fresh one (as a policy trial's, after
+    # the restored hand-over) loses the integral correction the plan built up, and the 0.5 mm
+    # keyhole then misses at m = 0. The nominal state is the same; the realised offset of both
+    # kinds of row is recorded (measured_offset_m).
     spec = perturbation(h.insertion, m, seed)
-    servo = TcpServo(env, ik=_shared_ik())
+    servo = h.servo
     record = {**spec, **perturb(env, h.insertion, spec, servo)}
     horizon = recovery_horizon(task)
     steps, success = 0, False
@@ -115,8 +118,6 @@ def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
 def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, profile, dev, video: bool = False,
                      execution: str = "receding") -> dict:  # fmt: skip
     """One policy trial of the recovery protocol (evaluate's worker calls it)."""
-    from stair_bench.harness.evaluate import drive, make_env
-
     env = make_env(task, profile, video)
     try:
         record = start(env, seed, m)
@@ -127,6 +128,22 @@ def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, pro
     horizon = recovery_horizon(task) if profile.max_steps is None else min(profile.max_steps, recovery_horizon(task))
     out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
     return {"task": task, "level": env.task.level, "seed": seed, **out, "protocol": "recovery", **record}
+
+
+def recovery_table(results: list[dict]) -> dict:
+    """Success per offset m: per task, per level and overall (the recovery curves)."""
+    offsets = sorted({r["m"] for r in results})
+    out: dict = {"offsets": offsets, "per_task": {}, "per_level": {}, "overall": {}}
+    for m in offsets:
+        rows = [r for r in results if r["m"] == m]
+        t = table(rows)
+        for name, row in t["per_task"].items():
+            out["per_task"].setdefault(name, {})[str(m)] = row
+        for level, row in t["per_level"].items():
+            if row["trials"]:
+                out["per_level"].setdefault(level, {})[str(m)] = row
+        out["overall"][str(m)] = t["overall"]
+    return out
 
 
 def _scripted_job(job: tuple) -> dict:
@@ -142,7 +159,6 @@ def evaluate_scripted(style: str, tasks, trials: int, offsets=OFFSETS, out=".", 
     from tqdm import tqdm
 
     from stair_bench.errors import ConfigError
-    from stair_bench.harness.evaluate import recovery_table
     from stair_bench.locks import exclusive
     from stair_bench.paths import atomic_write
     from stair_bench.workers import cap_workers, results

@@ -26,9 +26,9 @@ Randomisation
     m, y in [-0.37, -0.31] m, yaw +-20 deg. The key settles in its stand during reset.
 Success
     The shackle has risen >= 8 mm out of the body with the key in the lock (the blade's tip
-    within 3 mm of the keyway's axis and >= 10 mm below the plate), the cylinder turned
-    >= 20 deg, and no mechanism joint beyond its range: the moment the key opens it (an
-    episode ends there; a released cylinder springs back to ~10 deg, the shackle stays out).
+    within 3 mm of the keyway's axis and >= 10 mm below the plate), the cylinder turned off
+    its rest (>= 5 deg: ~48 deg as the shackle comes out, ~10 deg once the key is let go),
+    and no mechanism joint beyond its range.
     Without the key the shackle can only rise when a blow drives a contact through (MuJoCo's
     limits and contacts are soft): random arms that smash the lock did so on 7 of 20 seeds,
     with the pin, cylinder or shackle far outside their ranges.
@@ -76,9 +76,10 @@ PIN_TOP = 0.020
 UNLOCK_DEPTH = 0.0025
 SHACKLE_OPEN = 0.008
 FOOT_HALF_Y = 0.005  # the shackle's foot, across the cam's path: wide enough that the cam frees it at ~45 deg
-# The cylinder off its rest: only a key that holds the pin down turns it. It frees the shackle
-# at ~48 deg, so at the moment the shackle is out it stands there; let go, it springs back to ~10.
-CYLINDER_TURNED = np.deg2rad(20)
+# The cylinder off its rest (0; the pin blocks it there, flailing moved it < 0.3 deg): only a key
+# that holds the pin down turns it. It frees the shackle at ~48 deg; let go, it springs back
+# until the cam rests on the risen foot, ~10 deg.
+CYLINDER_TURNED = np.deg2rad(5)
 KEY_IN_RADIUS, KEY_IN_DEPTH = 0.003, 0.010  # the blade's tip: off the keyway's axis, below the plate
 # Stiff joint limits (MuJoCo's default 0.02 s lets a 10 g shackle on its spring sink 2 mm past its stop)
 MECHANISM_LIMIT = [0.004, 1.0]

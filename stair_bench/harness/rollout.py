@@ -1,0 +1,149 @@
+"""One trial's control loop, shared by the full and the recovery protocol: the env a run's
+trials use, the policy driving it (receding-horizon chunks or ACT-style temporal ensembling),
+and the partial credit a trial records.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from stair_bench.env import StairBenchEnv
+from stair_bench.errors import ConfigError
+from stair_bench.harness.config import Profile
+
+EXECUTIONS = ("receding", "ensemble")
+ENSEMBLE_DECAY = 0.1  # m in w_i = exp(-m i)
+
+
+class TemporalEnsemble:
+    """The running weighted mean of every predicted chunk's action for the current step."""
+
+    def __init__(self, decay: float = ENSEMBLE_DECAY) -> None:
+        self.decay = decay
+        self.chunks: list[tuple[int, np.ndarray]] = []  # (step predicted at, chunk (H, D))
+
+    def add(self, step: int, chunk: np.ndarray) -> None:
+        self.chunks = [(s, c) for s, c in self.chunks if step - s < len(c)] + [(step, chunk)]
+
+    def action(self, step: int) -> np.ndarray:
+        preds = np.stack([c[step - s] for s, c in self.chunks])  # oldest first
+        w = np.exp(-self.decay * np.arange(len(preds)))
+        return (w[:, None] * preds).sum(0) / w.sum()
+
+
+_ENVS: dict[tuple, StairBenchEnv] = {}  # per process: building one costs ~0.5 s, a reset ~10 ms
+
+
+def make_env(task: str, profile: Profile, video: bool = False) -> StairBenchEnv:
+    """The env a run's trials use (its track's observations, images and cameras), built once
+    per process and reset by every trial: `reset(seed)` restores everything a trial reads."""
+    track = profile.observation
+    key = (task, track["mode"], track["image_size"], tuple(track["cameras"]), video)
+    if key not in _ENVS:
+        _ENVS[key] = StairBenchEnv(
+            task,
+            obs_mode=track["mode"],
+            image_size=track["image_size"],
+            cameras=tuple(track["cameras"]),
+            render_mode="rgb_array" if video else None,
+        )
+    return _ENVS[key]
+
+
+def rollout(
+    model,
+    task: str,
+    task_index: int,
+    seed: int,
+    profile: Profile,
+    dev,
+    video: bool = False,
+    execution: str = "receding",
+) -> dict:
+    env = make_env(task, profile, video)
+    obs, _ = env.reset(seed=seed)
+    horizon = (
+        env.task.max_episode_steps if profile.max_steps is None else min(profile.max_steps, env.task.max_episode_steps)
+    )
+    out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
+    return {"task": task, "level": env.task.level, "seed": seed, **out}
+
+
+def drive(
+    model,
+    env: StairBenchEnv,
+    obs: dict[str, np.ndarray],
+    task_index: int,
+    seed: int,
+    horizon: int,
+    profile: Profile,
+    dev,
+    video: bool = False,
+    execution: str = "receding",
+) -> dict:
+    """The policy in control of `env` from `obs` for up to `horizon` steps, until success or a
+    physics error: success, steps, the key conditions ever reached, the final pose error."""
+    track = profile.observation
+    if execution not in EXECUTIONS:
+        raise ConfigError(f"execution must be one of {list(EXECUTIONS)}, got {execution!r}")
+    replan = max(1, model.cfg.horizon // 2) if execution == "receding" else 1
+    ensemble = TemporalEnsemble()
+    success, steps, frames, queue = False, 0, [], []
+    # How far a trial got, for partial credit: each key condition ever true, alignment reached.
+    reached = dict.fromkeys([*env.task.key_conditions(env.data), "alignment"], False)
+    generator = torch.Generator(device=dev).manual_seed(seed)
+    terminated = False
+    while steps < horizon and not success and not terminated:
+        if steps % replan == 0:
+            batch = observation_batch(obs, track, task_index, dev)
+            chunk = model.act(batch, generator=generator)[0].cpu().numpy()
+            if execution == "ensemble":
+                ensemble.add(steps, chunk)
+            else:
+                queue = list(chunk[:replan])
+        action = ensemble.action(steps) if execution == "ensemble" else queue.pop(0)
+        obs, _, terminated, _, info = env.step(action.astype(np.float32))
+        steps += 1
+        if video:
+            frames.append(env.render())
+        success = bool(info["is_success"])
+        now = {**env.task.key_conditions(env.data), "alignment": env.task.in_alignment(env.data)}
+        reached = {k: reached[k] or bool(v) for k, v in now.items()}
+    return {
+        "success": success,
+        "steps": steps,
+        "reached": reached,
+        "final_pose_error": [float(x) for x in env.task.pose_error(env.data)],
+        **({"physics_error": env.physics_error} if env.physics_error else {}),
+        "_frames": frames,
+    }
+
+
+def observation_batch(obs: dict[str, np.ndarray], track: dict, task_index: int, dev) -> dict[str, torch.Tensor]:
+    """A policy's inference batch (of one) from an env observation of the run's track."""
+    batch = {"qpos": torch.from_numpy(obs["qpos"])[None].to(dev), "task": torch.tensor([task_index], device=dev)}
+    if track["mode"] == "state":
+        batch["state"] = torch.from_numpy(obs["state"])[None].to(dev)
+    else:
+        batch["images"] = torch.from_numpy(np.stack([obs[f"{c}_image"] for c in track["cameras"]]))[None].to(dev)
+    return batch
+
+
+def table(results: list[dict]) -> dict:
+    """Success rates per task, per level and overall (paper Tables 2 and 3)."""
+
+    def rate(rows):
+        out = {"success": float(np.mean([r["success"] for r in rows])) if rows else None, "trials": len(rows)}
+        if rows and all("reached" in r for r in rows):  # share of trials that reached each condition
+            names = dict.fromkeys(k for r in rows for k in r["reached"])
+            out["reached"] = {k: float(np.mean([r["reached"].get(k, False) for r in rows])) for k in names}
+        return out
+
+    return {
+        "per_task": {
+            t: rate([r for r in results if r["task"] == t]) for t in dict.fromkeys(r["task"] for r in results)
+        },
+        "per_level": {lv: rate([r for r in results if r["level"] == lv]) for lv in ("easy", "middle", "hard")},
+        "overall": rate(results),
+    }
