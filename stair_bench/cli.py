@@ -174,7 +174,12 @@ def cmd_run(args: argparse.Namespace) -> None:
 def cmd_report(args: argparse.Namespace) -> None:
     from stair_bench.harness.report import report
 
-    print(f"wrote {report(args.runs, args.out, data_dir=args.data_dir)}")
+    path = report(args.runs, args.out, data_dir=args.data_dir)
+    if args.claims:
+        from stair_bench.harness.claims import format_claims
+
+        print("\n".join(format_claims(json.loads((path.parent / "report.json").read_text())["claims"])))
+    print(f"wrote {path}")
 
 
 def cmd_probe(args: argparse.Namespace) -> None:
@@ -306,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("runs", metavar="RUNS", help="a folder of evaluated runs")
     p.add_argument("--out", help="where report.md and the figures go (default RUNS/report)")
     p.add_argument("--data-dir", help="where runs without recorded data files trained (`train --data-dir`)")
+    p.add_argument("--claims", action="store_true", help="also print the table of the paper's claims and verdicts")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("probe", help="open-loop checks of a trained run: chunk error; STAIR's use of its condition")

@@ -460,6 +460,13 @@ def report(
                 if points:
                     plot_alpha_success(points, paper, out / f"alpha_success_{profile}.png")
                     lines += [f"![Fig. 1-style: alpha vs baseline success](alpha_success_{profile}.png)", ""]
+    from stair_bench.harness.claims import claims, format_claims
+
+    verdicts = claims(cells, recovery)
+    lines += ["## The paper's claims, tested", "", *format_claims(verdicts), "",
+              "One-sided tests at alpha 0.05 (`stair_bench/harness/claims.py`); a and b are the two rows' "
+              "successes/trials (or the observed contrast of a bootstrap claim).", ""]  # fmt: skip
+    summary["claims"] = verdicts
     if recovery:
         lines += recovery_section(recovery, out if figures else None)
         summary["recovery"] = {k: recovery_rates(c["trials"]) for k, c in recovery.items()}

@@ -1,0 +1,126 @@
+"""The paper's claims as one-sided tests over evaluated rows (issue 20): a verdict per claim.
+
+Each claim compares rows of one profile (cells "profile:policy/data", as `report` pools them):
+two success rates by Fisher's exact test, one-sided in the claim's direction; a difference of
+differences (the deliberate gain on hard against easy tasks; the recovery drop from m = 0 to 2)
+by a bootstrap over trials (10,000 resamples, fixed seed). Verdicts at alpha = 0.05:
+*supported* (the claim's direction), *contradicted* (the opposite direction, tested the same
+way), or *not separable at this scale*, with the trials per row a two-proportion test would need
+for 80% power at the observed rates.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+ALPHA = 0.05
+BOOTSTRAP = 10_000
+
+#: (name, better row, worse row[, levels]) over "policy/data"; levels restricts the trials
+RATE_CLAIMS = [
+    ("deliberate > fluent (baseline)", "baseline/deliberate", "baseline/fluent"),
+    ("resample > fluent", "resample/fluent", "baseline/fluent"),
+    ("deliberate > resample", "baseline/deliberate", "resample/fluent"),
+    ("STAIR / fluent > baseline / fluent", "stair/fluent", "baseline/fluent"),
+    ("STAIR / deliberate > baseline / deliberate", "stair/deliberate", "baseline/deliberate"),
+    ("bc: deliberate > fluent (Table 1)", "bc/deliberate", "bc/fluent"),
+    ("bc: resample > fluent (Table 1)", "bc_resample/fluent", "bc/fluent"),
+]
+
+
+def _successes(trials: list[dict], levels: tuple[str, ...] | None = None) -> np.ndarray:
+    return np.array([bool(t["success"]) for t in trials if levels is None or t["level"] in levels], dtype=float)
+
+
+def fisher_greater(k1: int, n1: int, k2: int, n2: int) -> float:
+    """One-sided p-value that rate 1 > rate 2 (Fisher's exact test)."""
+    from scipy.stats import fisher_exact
+
+    return float(fisher_exact([[k1, n1 - k1], [k2, n2 - k2]], alternative="greater")[1])
+
+
+def trials_needed(p1: float, p2: float, alpha: float = ALPHA, power: float = 0.8) -> int | None:
+    """Trials per row for a one-sided two-proportion z-test to separate p1 from p2."""
+    if p1 == p2:
+        return None
+    from scipy.stats import norm
+
+    za, zb = norm.ppf(1 - alpha), norm.ppf(power)
+    pbar = (p1 + p2) / 2
+    n = (za * math.sqrt(2 * pbar * (1 - pbar)) + zb * math.sqrt(p1 * (1 - p1) + p2 * (1 - p2))) ** 2 / (p1 - p2) ** 2
+    return math.ceil(n)
+
+
+def _verdict(p_for: float, p_against: float) -> str:
+    if p_for < ALPHA:
+        return "supported"
+    if p_against < ALPHA:
+        return "contradicted"
+    return "not separable at this scale"
+
+
+def rate_claim(name: str, better: np.ndarray, worse: np.ndarray) -> dict[str, Any]:
+    k1, n1, k2, n2 = int(better.sum()), len(better), int(worse.sum()), len(worse)
+    p_for, p_against = fisher_greater(k1, n1, k2, n2), fisher_greater(k2, n2, k1, n1)
+    out = {"claim": name, "a": f"{k1}/{n1}", "b": f"{k2}/{n2}", "test": "Fisher one-sided",
+           "p": p_for, "verdict": _verdict(p_for, p_against)}  # fmt: skip
+    if out["verdict"].startswith("not"):
+        out["trials_needed"] = trials_needed(k1 / n1, k2 / n2)
+    return out
+
+
+def bootstrap_claim(name: str, samples: list[np.ndarray], contrast, seed: int = 0) -> dict[str, Any]:
+    """P(contrast <= 0) under resampling each row's trials: the one-sided p of contrast > 0."""
+    rng = np.random.default_rng(seed)
+    observed = contrast(*[s.mean() for s in samples])
+    draws = np.empty(BOOTSTRAP)
+    for b in range(BOOTSTRAP):
+        draws[b] = contrast(*[rng.choice(s, len(s)).mean() for s in samples])
+    p_for, p_against = float((draws <= 0).mean()), float((draws >= 0).mean())
+    return {"claim": name, "a": f"{observed:+.3f}", "b": "", "test": "bootstrap over trials", "p": p_for,
+            "verdict": _verdict(p_for, p_against)}  # fmt: skip
+
+
+def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> list[dict[str, Any]]:
+    """Every claim whose rows exist, per profile."""
+    out = []
+    profiles = sorted({k.split(":", 1)[0] for k in cells})
+    for profile in profiles:
+        rows = {k.split(":", 1)[1]: c["trials"] for k, c in cells.items() if k.startswith(profile + ":")}
+        for name, a, b in RATE_CLAIMS:
+            if a in rows and b in rows:
+                out.append({"profile": profile, **rate_claim(name, _successes(rows[a]), _successes(rows[b]))})
+        if "baseline/deliberate" in rows and "baseline/fluent" in rows:
+            d, f = rows["baseline/deliberate"], rows["baseline/fluent"]
+            parts = [_successes(x, (lv,)) for lv in ("hard", "easy") for x in (d, f)]
+            if all(len(p) for p in parts):
+                name = "deliberate gain larger on hard than on easy tasks"
+                gain = lambda dh, fh, de, fe: (dh - fh) - (de - fe)  # noqa: E731
+                out.append({"profile": profile, **bootstrap_claim(name, parts, gain)})
+    for profile in sorted({k.split(":", 1)[0] for k in recovery or {}}):
+        rows = {k.split(":", 1)[1]: c["trials"] for k, c in (recovery or {}).items() if k.startswith(profile + ":")}
+        for policy in sorted({r.split("/")[0] for r in rows}):
+            d, f = rows.get(f"{policy}/deliberate"), rows.get(f"{policy}/fluent")
+            if not d or not f:
+                continue
+            parts = [_successes([t for t in x if t["m"] == m]) for x in (d, f) for m in (0, 2)]
+            if all(len(p) for p in parts):
+                name = f"{policy}: deliberate loses less from m = 0 to m = 2 than fluent"
+                less = lambda d0, d2, f0, f2: (f0 - f2) - (d0 - d2)  # noqa: E731
+                out.append({"profile": profile, **bootstrap_claim(name, parts, less)})
+    return out
+
+
+def format_claims(rows: list[dict[str, Any]]) -> list[str]:
+    if not rows:
+        return ["No claim has both of its rows evaluated yet."]
+    lines = ["| profile | claim | a | b | test | p (one-sided) | verdict |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        verdict = r["verdict"] + (f" (~{r['trials_needed']} trials per row)" if r.get("trials_needed") else "")
+        lines.append(
+            f"| {r['profile']} | {r['claim']} | {r['a']} | {r['b']} | {r['test']} | {r['p']:.3g} | {verdict} |"
+        )
+    return lines
