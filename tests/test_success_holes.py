@@ -150,3 +150,21 @@ def test_a_brick_flush_on_the_studs_at_a_yaw_the_seat_cannot_take_is_not_seated(
     assert not env.task.evaluate(env.data).conditions["seated"]
     settle(env, 1.0)
     assert not env.task.evaluate(env.data).success
+
+
+@pytest.mark.parametrize("task, target", [("stack_bowls", "large_bowl"), ("stack_lego", "lego_base"),
+                                          ("insert_flowers", "vase"), ("coin_into_safe", "safe")])  # fmt: skip
+def test_a_target_an_arm_props_up_or_pins_is_no_success(task, target, monkeypatch):
+    """Found missing by an adversarial search: only the target's tilt was checked, so a target
+    lifted, propped or pinned by an arm at the moment of success counted. It must stand alone."""
+    env = solved(task, seed=21)
+    link = env.model.body("left/link6").id
+    target_geoms = {g for g in range(env.model.ngeom) if env.model.geom_bodyid[g] == env.task.body_id[target]}
+    real = ContactProbe.touching
+    monkeypatch.setattr(
+        ContactProbe,
+        "touching",
+        lambda self, data: real(self, data) | ({link} if self.geoms <= target_geoms else set()),
+    )
+    ev = env.task.evaluate(env.data)
+    assert not ev.success and not ev.conditions[f"{target}_free"]

@@ -98,9 +98,17 @@ class Task(abc.ABC):
         # a part is released only when no body of either arm touches it: fingers, palm or links
         # (a part left leaning on a hand is held by it)
         self.arm_bodies = frozenset(b for bodies in robot.bodies.values() for b in bodies)
+        self._probes: dict[str, ContactProbe] = {}
         self.body_id = {n: model.body(n).id for n in self.objects}
         self.qpos_adr = {n: free_joint_qpos(model, n) for n in self.objects}
         self._dof_adr = {n: int(model.jnt_dofadr[model.body_jntadr[b]]) for n, b in self.body_id.items()}
+
+    def untouched(self, data: mujoco.MjData, name: str) -> bool:
+        """No body of either arm touches object `name`: a target that stands on its own, not
+        one an arm lifts, props up or pins at the moment of success."""
+        if name not in self._probes:
+            self._probes[name] = ContactProbe(self.model, [self.body_id[name]])
+        return not (self.arm_bodies & self._probes[name].touching(data))
 
     @abc.abstractmethod
     def initialize_episode(self, data: mujoco.MjData, rng: np.random.Generator) -> None:

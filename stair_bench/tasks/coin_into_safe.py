@@ -20,7 +20,7 @@ Success
     The whole coin is inside the safe (below the lid's underside, within the walls), fallen
     to the lower half of the safe (a dropped coin may roll on its edge for seconds there, and
     the closed safe keeps it, so rest is not asked),
-    no part of either arm touches it, and the safe stands (within 10 deg of upright).
+    no part of either arm touches it or the safe, and the safe stands (within 10 deg of upright).
     A coin on the lid or stuck in the slot is not a success.
 Alignment phase
     The coin's lowest point is within 20 mm (horizontally) of the slot's centre and less than
@@ -179,6 +179,7 @@ class CoinIntoSafe(Task):
         cond = {
             "inside": self._inside(data),
             "safe_standing": self.standing(data, "safe"),
+            "safe_free": self.untouched(data, "safe"),
             "released": not (self.arm_bodies & self._contacts.touching(data)),
             "fallen": self._coin_in_slot_frame(data)[2] < -SAFE_H / 2,
         }

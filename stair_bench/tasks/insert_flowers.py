@@ -17,7 +17,7 @@ Randomisation
     y in [-0.18, -0.12] m. The flower starts in the holder and leans to rest during reset.
 Success
     The stem's bottom is at least 30 mm below the top of the neck, its axis passes through
-    the bore, tilt < 15 deg, the flower is at rest, no part of either arm touches it, and the vase
+    the bore, tilt < 15 deg, the flower is at rest, no part of either arm touches it or the vase, and the vase
     stands (its axis within 10 deg of vertical).
 Alignment phase
     The stem's bottom is within 25 mm (horizontally) of the neck's axis and less than 40 mm
@@ -157,6 +157,7 @@ class InsertFlowers(Task):
             "inserted": self._inserted(data),
             "upright": bool(self._tilt(data) < TILT_TOL),
             "vase_standing": self.standing(data, "vase"),
+            "vase_free": self.untouched(data, "vase"),
             "released": released,
             "at_rest": speed < REST_SPEED,
         }

@@ -15,7 +15,8 @@ Randomisation
     [0.26, 0.34] m, y in [-0.37, -0.31] m; both at any yaw (they are round).
 Success
     The small bowl rests flat inside the large one (its bottom on the large floor, centres
-    within 15 mm, tilt < 8 deg, speed < 1 cm/s), and no part of either arm touches it.
+    within 15 mm, tilt < 8 deg, speed < 1 cm/s), and no part of either arm touches it or the
+    large bowl (which stands on its own).
 Alignment phase
     The small bowl is off the table and within 60 mm (horizontally) and 70 mm (above its
     resting height) of its goal in the large bowl, or touching the large bowl.
@@ -141,6 +142,7 @@ class StackBowls(Task):
             "released": released,
             "at_rest": speed < REST_SPEED,
             "upright": bool(upright),
+            "large_bowl_free": self.untouched(data, "large_bowl"),
         }
         return Evaluation(all(cond.values()), cond)
 

@@ -18,7 +18,7 @@ Randomisation
 Success
     The loose brick sits flush on the base (bottom within 1 mm of the base's top, tilt < 3
     deg, yaw within 15 deg of a quarter turn, centres within 2.5 mm), at rest, no part of
-    either arm touches it, and the base stands (within 10 deg of upright: an upturned assembly
+    either arm touches it or the base, and the base stands (within 10 deg of upright: an upturned assembly
     is no success).
 Alignment phase
     The loose brick is off the table within 40 mm (horizontally) and 50 mm (above flush) of
@@ -181,6 +181,7 @@ class StackLego(Task):
         cond = {
             "seated": self._flush(data),
             "base_standing": self.standing(data, "lego_base"),
+            "lego_base_free": self.untouched(data, "lego_base"),
             "released": released,
             "at_rest": speed < REST_SPEED,
         }
