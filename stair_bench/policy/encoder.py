@@ -99,7 +99,8 @@ class StateEncoder(nn.Module):
     """The privileged state (the env's `state`: slots of 9 numbers, padded to `slots`) +
     proprioception + a task id -> one token per slot (an MLP per slot position: its meaning is
     the task's, which the instruction token names), one for the joints, one for the task, and
-    one *scene* token: an MLP over every slot and the joints together.
+    one *scene* token: an MLP over every slot, the joints and the task (one-hot: what a slot
+    holds is the task's) together.
 
     The scene token is there because alignment is relational (the cap's pose relative to the
     pen, the TCP's relative to the bowl): per-slot tokens leave every relation to the layers
@@ -117,7 +118,7 @@ class StateEncoder(nn.Module):
             nn.Sequential(nn.Linear(POSE_SLOT, dim), nn.SiLU(), nn.Linear(dim, dim)) for _ in range(slots)
         )
         self.proprio = nn.Sequential(nn.Linear(proprio_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-        width = slots * POSE_SLOT + proprio_dim
+        width = slots * POSE_SLOT + proprio_dim + n_tasks  # + the task, one-hot: a slot means the task's object
         self.scene = nn.Sequential(
             nn.Linear(width, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, dim)
         )
@@ -139,7 +140,8 @@ class StateEncoder(nn.Module):
     def forward(self, batch: dict[str, torch.Tensor], proprio: torch.Tensor) -> torch.Tensor:
         x = ((pad_state(batch["state"], self.slots) - self.mean) / self.std).view(-1, self.slots, POSE_SLOT)
         tokens = [mlp(x[:, i]) for i, mlp in enumerate(self.slot_mlps)]
-        scene = self.scene(torch.cat([x.flatten(1), proprio], dim=-1))
+        task = nn.functional.one_hot(batch["task"], self.instruction.num_embeddings).to(x.dtype)
+        scene = self.scene(torch.cat([x.flatten(1), proprio, task], dim=-1))
         tokens += [self.proprio(proprio), scene, self.instruction(batch["task"])]
         return self.norm(torch.stack(tokens, dim=1))
 
