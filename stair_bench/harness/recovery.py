@@ -39,6 +39,12 @@ DELIBERATE_ALIGNMENT_FRAMES = {
 }
 
 
+def _no_handover(task: str, level: str, seed: int, m: float, error: Exception) -> dict:
+    """The record of a trial whose seed the demonstrator failed before the hand-over."""
+    return {"task": task, "level": level, "seed": seed, "m": m, "protocol": "recovery", "handover_failed": str(error),
+            "success": False, "steps": 0, "reached": {}}  # fmt: skip
+
+
 def recovery_seeds(trials: int) -> list[int]:
     return [RECOVERY_SEED_BASE + k for k in range(trials)]
 
@@ -74,8 +80,7 @@ def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
         h: Handover = run_to_handover(env, seed, style)
     except NoHandoverError as e:
         env.close()
-        return {"task": task, "level": env.task.level, "seed": seed, "m": m, "protocol": "recovery",
-                "handover_failed": str(e), "success": False, "steps": 0, "reached": {}}  # fmt: skip
+        return _no_handover(task, env.task.level, seed, m, e)
     # The plan's own servo moves the object and goes on: a fresh one (as a policy trial's, after
     # the restored hand-over) loses the integral correction the plan built up, and the 0.5 mm
     # keyhole then misses at m = 0. The nominal state is the same; the realised offset of both
@@ -122,8 +127,7 @@ def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, pro
     try:
         record = start(env, seed, m)
     except NoHandoverError as e:  # the demonstrator failed this seed before the hand-over: recorded, no trial
-        return {"task": task, "level": env.task.level, "seed": seed, "m": m, "protocol": "recovery",
-                "handover_failed": str(e), "success": False, "steps": 0, "reached": {}, "_frames": []}  # fmt: skip
+        return {**_no_handover(task, env.task.level, seed, m, e), "_frames": []}
     obs = env.observation()
     horizon = recovery_horizon(task) if profile.max_steps is None else min(profile.max_steps, recovery_horizon(task))
     out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
