@@ -169,6 +169,11 @@ def cmd_run(args: argparse.Namespace) -> None:
     path = evaluate(run, None, args.device, workers=1 if args.profile.startswith("smoke") else default_workers())
     print(format_table(json.loads(path.read_text())))
     print(f"wrote {path}")
+    from stair_bench.harness.probe import format_probe, probe
+
+    # what the row's model does with its inputs (STAIR: its condition), beside its success (report)
+    print(format_probe(probe(run, save=True)))
+    print(f"wrote {run / 'probe.json'}")
 
 
 def cmd_report(args: argparse.Namespace) -> None:
@@ -185,7 +190,7 @@ def cmd_report(args: argparse.Namespace) -> None:
 def cmd_probe(args: argparse.Namespace) -> None:
     from stair_bench.harness.probe import format_probe, probe
 
-    result = probe(args.run, args.frames, args.data_dir, args.demos)
+    result = probe(args.run, args.frames, args.data_dir, args.demos, save=args.save)
     print(json.dumps(result, indent=2) if args.json else format_probe(result))
 
 
@@ -320,6 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", help="where the run's demos are, if not where it recorded them")
     p.add_argument("--demos", metavar="DIR", help="held-out demos instead (DIR/<task>/<data>.h5, from `generate`)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--save", action="store_true", help="also write RUN/probe.json (read by `report`)")
     p.set_defaults(func=cmd_probe)
 
     p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")

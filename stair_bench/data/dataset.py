@@ -2,7 +2,8 @@
 
 Sample t of a demo gives the observation at t (images, proprioception and, on the state
 track, the privileged `state`), the action chunk t..t+H-1 (padded with the
-demo's last action, with a mask), the video clip at t + offsets (clamped to the demo), and
+demo's last action, with a mask), the video clip at t + offsets (clamped to the demo; with a
+state, also the state and joints at those frames, `state_clip`), and
 the frame's phase and key-moment weight (1 inside paper Eq. 2's critical window of radius
 `key_window` frames around the key moments, else 0; Eq. 2's w_t = 1 + (lambda - 1) * it).
 Images stay uint8 and channel-last, (cameras, H, W, 3) and (offsets, cameras, H, W, 3): a
@@ -123,10 +124,12 @@ class DemoDataset(torch.utils.data.Dataset):
             "phase": torch.tensor(int(d["phase"][t])),
             "key_weight": torch.tensor(float(d["key_weight"][t])),
         }
+        clip_t = np.clip(t + self.clip_offsets, 0, n - 1)
         if "obs/state" in d:
             item["state"] = torch.from_numpy(d["obs/state"][t])
+            # the clip's frames as privileged state (STAIR's state-clip ablation): state + joints
+            item["state_clip"] = torch.from_numpy(np.concatenate([d["obs/state"][clip_t], d["obs/qpos"][clip_t]], -1))
         if self.cameras:  # cameras=[]: no images at all (the state track without video)
-            clip_t = np.clip(t + self.clip_offsets, 0, n - 1)
             frames = np.unique(np.append(clip_t, t))
             views = {cam: self._image(demo, cam, frames) for cam in self.cameras}
             at = {int(f): i for i, f in enumerate(frames)}

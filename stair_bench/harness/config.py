@@ -70,9 +70,12 @@ PROFILES: dict[str, Profile] = {
         pretrain_steps=300, pretrain_batch=16,
     ),
     # The state track on 2 cores: policies see the privileged state (STAIR's clips stay video,
-    # the primary camera at 32 px); about 45 minutes per row, training plus evaluation.
+    # the primary camera at 32 px); about 45 minutes per row, training plus evaluation. The
+    # peak lr is high for a transformer (2e-3; gradients clipped at 1): on stack_bowls alone,
+    # 2500 steps at 5e-4 left bc at 0/20 and 5000 at 1/20, while 2e-3 gave 19/20 and 20/20
+    # (baseline: 16/20 at 2500 steps, against 11/20 at 5000 steps of 5e-4).
     "state": Profile(
-        "state", episodes=50, image_size=32, steps=15000, batch_size=256, lr=5e-4, trials=50, max_steps=None,
+        "state", episodes=50, image_size=32, steps=15000, batch_size=256, lr=2e-3, trials=50, max_steps=None,
         model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8},
         checkpoint_every=1000, pretrain_steps=300, pretrain_batch=16, obs_mode="state", cameras=("primary",),
     ),

@@ -14,6 +14,7 @@ held-out demos (new scenes, `generate --seed 500`) the same numbers measure gene
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -80,29 +81,53 @@ def probe(
     data_dir: str | Path | None = None,
     demos: str | Path | None = None,
     seed: int = 0,
+    save: bool = False,
 ) -> dict[str, Any]:
     """Per task: chunk errors (and the policy's own diagnostics) on `frames` frames of the
     run's training demos, or of held-out demos in `demos` (the gap between the two is how much
-    the policy memorised its scenes)."""
-    from stair_bench.harness import setup
-    from stair_bench.harness.checkpoint import load_run
+    the policy memorised its scenes). The snapshots a recipe kept at its phase ends (STAIR's
+    `stage1.pt`) get their diagnostics too, under "snapshots". With `save` the result goes to
+    the run's `probe.json` (`probe_heldout.json` with `demos`), where `report` reads it."""
+    from stair_bench.harness.checkpoint import checkpoint_file, load_run
+    from stair_bench.paths import atomic_write
 
     model, spec, step, dev = load_run(run, "cpu")
-    rng = np.random.default_rng(seed)
-
-    def noise() -> torch.Generator:  # the same flow noise for every chunk compared
-        return torch.Generator().manual_seed(seed)
-
+    files = _files(spec, data_dir, demos)
     out: dict[str, Any] = {
         "run": str(run),
         "policy": spec.preset.name,
         "step": step,
         "frames_from": "held-out demos" if demos is not None else "training demos",
         "legend": model.diagnostics_legend,
-        "tasks": {},
+        "tasks": _rows(model, spec, files, frames, seed, dev),
+        "snapshots": {},
     }
+    folder = checkpoint_file(run).parent
+    for snap in sorted(folder.glob("*.pt")):
+        if snap.name != "checkpoint.pt":
+            snap_model, _, snap_step, _ = load_run(snap, "cpu")
+            rows = _rows(snap_model, spec, files, frames, seed, dev, diagnostics_only=True)
+            out["snapshots"][snap.stem] = {"step": snap_step, "tasks": rows}
+    if save:
+        name = "probe_heldout.json" if demos is not None else "probe.json"
+        text = json.dumps(out, indent=2)
+        atomic_write(folder / name, lambda tmp: Path(tmp).write_text(text))
+    return out
+
+
+def _rows(
+    model, spec: RunSpec, files: dict[str, Path], frames: int, seed: int, dev, diagnostics_only: bool = False
+) -> dict[str, dict[str, Any]]:
+    from stair_bench.harness import setup
+
+    rng = np.random.default_rng(seed)  # the same frames for every model probed
+
+    def noise() -> torch.Generator:  # the same flow noise for every chunk compared
+        return torch.Generator().manual_seed(seed)
+
     keys = dict.fromkeys(("qpos", "actions", "action_mask", *model.batch_keys))
-    for task, path in _files(spec, data_dir, demos).items():
+    out = {}
+    for task, path in files.items():
         ds = setup.dataset(spec, model, path, episodes=None)
         phase = np.concatenate([d["phase"] for d in ds.demos])  # samples are numbered demo by demo
         idx = _frames(phase, min(frames, len(ds)), rng)
@@ -111,19 +136,19 @@ def probe(
         b = {k: torch.stack([it[k] for it in items]).to(dev) for k in keys}
         b["task"] = torch.full((len(idx),), spec.task_index[task], device=dev)
         target, mask = b["actions"], b["action_mask"].float()
-        chunk = model.act(b, noise())
-        hold = b["qpos"][:, None].expand_as(target)
-        row = {
-            "frames": len(idx),
-            "alignment_frames": int(aligned.sum()),
-            "hold": _error(hold, target, mask),
-            "hold_alignment": _error(hold, target, mask, aligned),
-            "policy": _error(chunk, target, mask),
-            "policy_alignment": _error(chunk, target, mask, aligned),
-            "policy_transport": _error(chunk, target, mask, ~aligned),
-        }
+        row: dict[str, Any] = {"frames": len(idx), "alignment_frames": int(aligned.sum())}
+        if not diagnostics_only:
+            chunk = model.act(b, noise())
+            hold = b["qpos"][:, None].expand_as(target)
+            row |= {
+                "hold": _error(hold, target, mask),
+                "hold_alignment": _error(hold, target, mask, aligned),
+                "policy": _error(chunk, target, mask),
+                "policy_alignment": _error(chunk, target, mask, aligned),
+                "policy_transport": _error(chunk, target, mask, ~aligned),
+            }
         row |= model.diagnose(b, lambda c, target=target, mask=mask: _error(c, target, mask), noise)
-        out["tasks"][task] = row
+        out[task] = row
     return out
 
 
@@ -161,6 +186,14 @@ def format_probe(result: dict[str, Any]) -> str:
         "frames and on those of the alignment (beside holding still there) / transport phase (half the "
         "frames are drawn from each)"
     )
+    for name, snap in result.get("snapshots", {}).items():
+        keys = [k for k in extra if any(k in r for r in snap["tasks"].values())]
+        if not keys:
+            continue
+        lines += ["", f"snapshot {name} (step {snap['step']}): " + " ".join(f"{names[k]:>8s}" for k in keys)]
+        for task, r in snap["tasks"].items():
+            vals = [f"{1e3 * r[k]:8.1f}" if k.endswith("_error") else f"{r[k]:8.3f}" for k in keys]
+            lines.append(f"  {task:16s} " + " ".join(vals))
     if extra and result.get("legend"):
         lines.append(result["legend"])
     return "\n".join(lines)

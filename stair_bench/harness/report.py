@@ -195,6 +195,34 @@ def plot_losses(cells: dict[str, dict], out: Path, title: str) -> bool:
     return bool(drawn)
 
 
+FEATURE_KEYS = ("spread", "true_error", "shuffled_error", "predicted_error", "match")
+
+
+def feature_lines(named: dict[str, dict]) -> list[str]:
+    """The probe's diagnostics of every cell whose model has a dynamic clip (STAIR and its
+    ablations), from its runs' `probe.json`; a cell not probed says how to probe it."""
+    head = "| row | phase | " + " | ".join(k.removesuffix("_error") for k in FEATURE_KEYS) + " |"
+    out = [head, "|" + "---|" * (len(FEATURE_KEYS) + 2)]
+    for name, c in sorted(named.items()):
+        if not any(tag in (c.get("encoder") or "") for tag in ("video:", "clip:")):
+            continue
+        for run in c["runs"]:
+            path = Path(run) / "probe.json"
+            if not path.exists():
+                out.append(f"| {name} | not probed: `stair-bench probe {run} --save` |" + " |" * len(FEATURE_KEYS))
+                continue
+            result = json.loads(path.read_text())
+            phases = [("final", result["tasks"])] + [(k, v["tasks"]) for k, v in result.get("snapshots", {}).items()]
+            for phase, rows in phases:
+                cells = []
+                for k in FEATURE_KEYS:
+                    vals = [r[k] for r in rows.values() if k in r]
+                    v = sum(vals) / len(vals) if vals else None
+                    cells.append("-" if v is None else f"{1e3 * v:.1f}" if k.endswith("_error") else f"{v:.3f}")
+                out.append(f"| {name} | {phase} | " + " | ".join(cells) + " |")
+    return out if len(out) > 2 else []
+
+
 def recovery_rates(trials: list[dict]) -> dict[str, dict[str, dict[str, Any]]]:
     """Offset m -> cell_rates of its trials (per level, per task, overall)."""
     return {str(m): cell_rates([t for t in trials if t["m"] == m]) for m in sorted({t["m"] for t in trials})}
@@ -406,6 +434,20 @@ def report(
             paper3 = {t: {n: paper["table3_per_task"].get(n, {}).get(t) for n in t2} for t in tasks}
             rows3 = [(t, per_task[t], paper3[t]) for t in tasks if any(per_task[t].values())]
             lines += ["### Table 3: success per task", "", *_table(rows3, t2, first="task"), ""]
+        feature = feature_lines(named)
+        if feature:
+            lines += [
+                "### STAIR's dynamic feature (`stair-bench probe`, training demos)",
+                "",
+                "Means over tasks. spread: mean cosine between different frames' conditions (near 1: "
+                "collapsed); true / shuffled / predicted: open-loop chunk error (mrad) under the frame's own "
+                "clip condition, another frame's, and the query module's prediction (inference); match: "
+                "cosine(predicted, true). A STAIR row is read only where shuffled is well above true (the "
+                "expert uses the feature) and predicted lies nearer true than shuffled.",
+                "",
+                *feature,
+                "",
+            ]
         progress_lines = progress_table(named, t2 + [n for n in TABLE1 if n in rates])
         summary[f"{profile}_progress"] = {n: progress(c["trials"]) for n, c in named.items()}
         if progress_lines:

@@ -48,6 +48,11 @@ def cameras_needed(spec: RunSpec, model: Policy) -> list[str]:
     return cams[:1] if "clip" in model.batch_keys else []
 
 
+def _needs_state(spec: RunSpec, model: Policy) -> bool:
+    """The state track, or a policy that reads the privileged state's clip (STAIR's ablation)."""
+    return spec.observation["mode"] == "state" or "state_clip" in model.batch_keys
+
+
 def dataset(
     spec: RunSpec, model: Policy, path: Path, in_memory: bool = False, episodes: int | None = -1
 ) -> DemoDataset:
@@ -60,5 +65,5 @@ def dataset(
         key_window=spec.preset.resample.radius,
         in_memory=in_memory,
         episodes=spec.profile.episodes if episodes == -1 else episodes,
-        state_slots=model.cfg.state_slots if spec.observation["mode"] == "state" else None,
+        state_slots=model.cfg.state_slots if _needs_state(spec, model) else None,
     )

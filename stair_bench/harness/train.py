@@ -101,7 +101,12 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
         with open(run / "log.jsonl", "a") as log:
             t0, n0 = time.perf_counter(), step
             while step < prof.steps:
+                phase = model.training_phase
                 model.on_step(step, prof.steps)
+                snapshot = run / f"{phase}.pt"
+                if phase and model.training_phase != phase and not snapshot.exists():
+                    # (a resume past the switch finds it written: it precedes every later checkpoint)
+                    save_checkpoint(snapshot, {"model": model.state_dict(), "step": step, "config": config})
                 batch = {k: v.to(dev) for k, v in batches.next().items()}
                 loss = train_step(
                     model, opt, batch, learning_rate(step, prof.steps, prof.lr), f"{run} at step {step + 1}"

@@ -135,6 +135,12 @@ class Policy(nn.Module):
     def on_step(self, step: int, total: int) -> None:
         """Before each training step (stage switches); also after a resume, at its step."""
 
+    @property
+    def training_phase(self) -> str:
+        """The recipe's current phase (STAIR: stage1, stage2); when it changes, training keeps a
+        snapshot of the model as it ended the phase (`<phase>.pt` in the run), for `probe`."""
+        return ""
+
     def diagnose(
         self,
         batch: dict[str, torch.Tensor],

@@ -4,8 +4,14 @@
   loaded from a local path when given; otherwise a small AutoencoderKLWan is pre-trained on
   the benchmark's own demo clips (reconstruction) and then frozen. Which one was used is
   recorded with every result (`describe`).
-* Projector: a 3D convolution over the VAE latent of the clip at offsets Delta around the
-  chunk, then a Q-Former -> K tokens; an MLP turns them into the dynamic condition.
+* Projector: a 3D convolution over the VAE latent of the clip at offsets Delta (the frames
+  across the chunk), then a Q-Former -> K tokens; an MLP turns them into the dynamic condition.
+  With `motion` (a deviation, on by default) the projector sees the clip's first latent frame
+  and each later frame's change from it: a static scene then adds nothing to the later
+  frames, and what changes is the gripper and the held object.
+* `clip_source = "state"` (an ablation): the clip's frames are the privileged state and
+  joints at the same offsets, standardised (a fixed encoder) and read by an MLP; it tells a
+  failure of the video encoder from one of the method.
 * Stage I: the action expert is conditioned on (observation tokens, dynamic condition); the
   flow-matching loss trains projector, MLP, action expert and observation encoder (the video
   encoder stays frozen).
@@ -26,9 +32,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stair_bench.geometry import POSE_SLOT
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
 from stair_bench.policy.base import Budget, ModelConfig, Policy, PolicyConfig, TrainingData
-from stair_bench.policy.encoder import make_encoder
+from stair_bench.policy.encoder import STATE_STD_FLOOR, make_encoder, pad_state
 from stair_bench.policy.models import QPOS_STD_FLOOR, ActionCodec, Normalizer, observation_encoder, weighted_mean
 from stair_bench.policy.query import QFormer
 
@@ -37,12 +44,15 @@ from stair_bench.policy.query import QFormer
 class StairConfig(PolicyConfig):
     """The `[stair]` table of a preset."""
 
-    clip_offsets: tuple[int, ...] = (-8, -4, 0, 4, 8)  # control steps of the clip around the chunk's start
+    # control steps of the clip from the chunk's start: its frames across the 16-step chunk (WoG's)
+    clip_offsets: tuple[int, ...] = (0, 3, 7, 11, 15)
     stage1_fraction: float = 0.5  # share of the training steps in Stage I, then Stage II
     lambda_dyn: float = 1.0  # weight of Stage II's 1 - cosine term
     vae_path: str = ""  # a local Wan 2.1 VAE (diffusers format); empty: pre-train a small one on the demos
     cache_latents: bool = True  # encode every training clip once with the frozen VAE (float16, in memory)
     vae_lr_scale: float = 3.0  # the small VAE's pre-training learning rate, in units of the profile's
+    clip_source: str = "video"  # "video" (the paper) or "state": the clip as privileged state (ablation)
+    motion: bool = True  # the projector sees the first frame and each later frame's change from it
     table: ClassVar[str] = "stair"
 
     def __post_init__(self) -> None:
@@ -52,6 +62,8 @@ class StairConfig(PolicyConfig):
             raise ConfigError(f"[stair] stage1_fraction must be in [0, 1], got {self.stage1_fraction}")
         if not self.clip_offsets:
             raise ConfigError("[stair] clip_offsets must name at least one frame")
+        if self.clip_source not in ("video", "state"):
+            raise ConfigError(f"[stair] clip_source must be 'video' or 'state', got {self.clip_source!r}")
 
 
 def small_wan_vae(z_dim: int = 8, base_dim: int = 16):
@@ -109,17 +121,46 @@ class VideoEncoder(nn.Module):
         self.vae.eval()
 
 
+def motion_frames(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """The first frame along `dim` and each later frame's change from it."""
+    first = x.narrow(dim, 0, 1)
+    return torch.cat([first, x.narrow(dim, 1, x.shape[dim] - 1) - first], dim=dim)
+
+
 class Projector(nn.Module):
     """VAE latent -> K tokens: 3D conv, flatten to tokens, Q-Former."""
 
-    def __init__(self, z_dim: int, dim: int, n_queries: int, layers: int, heads: int) -> None:
+    def __init__(self, z_dim: int, dim: int, n_queries: int, layers: int, heads: int, motion: bool = True) -> None:
         super().__init__()
+        self.motion = motion
         self.conv = nn.Sequential(nn.Conv3d(z_dim, dim, 3, padding=1), nn.GroupNorm(8, dim), nn.SiLU())
         self.qformer = QFormer(dim, n_queries, layers, heads)
 
     def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        if self.motion:
+            latent = motion_frames(latent, 2)  # (B, z, T', h, w)
         tokens = self.conv(latent).flatten(2).transpose(1, 2)  # (B, T'*h*w, dim)
         return self.qformer(tokens)
+
+
+class StateClipProjector(nn.Module):
+    """The clip as privileged state, (B, frames, state + joints) -> K tokens: standardised with
+    the training data's statistics (a fixed encoder; `fit`), the first frame and the later
+    frames' changes from it with `motion`, an MLP to K tokens."""
+
+    def __init__(self, frames: int, width: int, dim: int, n_queries: int, motion: bool = True) -> None:
+        super().__init__()
+        self.motion, self.n_queries, self.dim = motion, n_queries, dim
+        self.norm = Normalizer(width, STATE_STD_FLOOR)
+        self.net = nn.Sequential(
+            nn.Linear(frames * width, 4 * dim), nn.SiLU(), nn.Linear(4 * dim, n_queries * dim)
+        )  # fmt: skip
+
+    def forward(self, clip: torch.Tensor) -> torch.Tensor:
+        x = self.norm(clip.float())
+        if self.motion:
+            x = motion_frames(x, 1)
+        return self.net(x.flatten(1)).view(-1, self.n_queries, self.dim)
 
 
 class StairPolicy(Policy):
@@ -131,30 +172,52 @@ class StairPolicy(Policy):
 
     def __init__(self, cfg: ModelConfig, options: StairConfig | None = None) -> None:
         super().__init__(cfg, options)
-        vae_path = self.options.vae_path or None
-        self.clip_offsets = tuple(self.options.clip_offsets)
-        self.batch_keys = (*self.batch_keys, "clip")  # on either track: the clip is video
+        opts = self.options
+        self.clip_offsets = tuple(opts.clip_offsets)
         self.encoder = make_encoder(cfg)
         self.query = QFormer(cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
-        self.video = VideoEncoder(vae_path, base_dim=cfg.vae_base_dim, size=cfg.video_size)
-        self.projector = Projector(self.video.z_dim, cfg.dim, cfg.queries, cfg.query_layers, cfg.heads)
+        self.video: VideoEncoder | None = None
+        if opts.clip_source == "state":
+            self.batch_keys = (*self.batch_keys, "state_clip")
+            width = POSE_SLOT * cfg.state_slots + cfg.action_dim
+            self.projector = StateClipProjector(len(self.clip_offsets), width, cfg.dim, cfg.queries, opts.motion)
+        else:  # on either track the clip is video
+            self.batch_keys = (*self.batch_keys, "clip")
+            self.video = VideoEncoder(opts.vae_path or None, base_dim=cfg.vae_base_dim, size=cfg.video_size)
+            self.projector = Projector(
+                self.video.z_dim, cfg.dim, cfg.queries, cfg.query_layers, cfg.heads, opts.motion
+            )  # fmt: skip
+            self.video.freeze()
         self.condition_mlp = nn.Sequential(nn.Linear(cfg.dim, cfg.dim), nn.SiLU(), nn.Linear(cfg.dim, cfg.dim))
         self.expert = ActionExpert(cfg.action_dim, cfg.horizon, cfg.dim, cfg.expert_layers, cfg.heads)
         self.flow = FlowMatching(steps=cfg.flow_steps)
         self.qpos_norm = Normalizer(cfg.action_dim, QPOS_STD_FLOOR)
         self.action_norm = ActionCodec(cfg.action_dim, cfg.relative_actions)
-        self.lambda_dyn = self.options.lambda_dyn
+        self.lambda_dyn = opts.lambda_dyn
         self.stage = 1
-        self.video.freeze()
 
     def describe(self) -> str:
-        return f"{observation_encoder(self.cfg)}; video: {self.video.name}"
+        clip = f"video: {self.video.name}" if self.video is not None else "clip: privileged state (ablation)"
+        motion = ", as motion (first frame + changes)" if self.options.motion else ""
+        return f"{observation_encoder(self.cfg)}; {clip}{motion}, offsets {list(self.clip_offsets)}"
+
+    @property
+    def training_phase(self) -> str:
+        return f"stage{self.stage}"
+
+    def fit_statistics(self, stats: dict[str, torch.Tensor]) -> None:
+        super().fit_statistics(stats)
+        if isinstance(self.projector, StateClipProjector):
+            state = pad_state(stats["state"], self.cfg.state_slots)
+            self.projector.norm.fit(torch.cat([state, stats["qpos"].float()], -1))
 
     # --- the training recipe ------------------------------------------------------------------
     def prepare(self, data: TrainingData, budget: Budget, fresh: bool) -> dict[str, Any]:
         """Pre-train the small video VAE on demo clips and freeze it (a fresh run without Wan
         weights); then, with `cache_latents`, encode every training clip once."""
         log: dict[str, Any] = {}
+        if self.video is None:  # the state clip: nothing to pre-train or cache
+            return log
         if fresh and not self.options.vae_path:
             loss = self.pretrain_video(
                 data, budget.pretrain_steps, budget.pretrain_batch, budget.lr * self.options.vae_lr_scale
@@ -174,6 +237,7 @@ class StairPolicy(Policy):
         from tqdm import tqdm
 
         vae = self.video
+        assert vae is not None
         vae.vae.requires_grad_(True)
         vae.vae.train()
         opt = torch.optim.AdamW(vae.vae.parameters(), lr=lr)
@@ -201,12 +265,12 @@ class StairPolicy(Policy):
         for start in tqdm(range(0, n, chunk), desc="cache video latents", disable=None):
             items = [data.dataset[i] for i in range(start, min(start + chunk, n))]
             clip = torch.stack([it["clip"] for it in items])[:, :, 0].to(device)
-            out.append(self.video.encode(clip).to(torch.float16).cpu())
+            out.append(self.video.encode(clip).to(torch.float16).cpu())  # type: ignore[union-attr]
         return torch.cat(out).to(device)
 
     def frozen_pathway(self) -> list[nn.Module]:
         """What Stage II freezes: video encoder, projector, condition MLP."""
-        return [self.video, self.projector, self.condition_mlp]
+        return [m for m in (self.video, self.projector, self.condition_mlp) if m is not None]
 
     def start_stage_two(self) -> None:
         self.stage = 2
@@ -215,7 +279,10 @@ class StairPolicy(Policy):
 
     def dynamic_condition(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """From the batch's cached VAE latents ("latent"), or by encoding the primary
-        camera's clip ("clip": (B, offsets, cams, H, W, 3)) with the frozen video encoder."""
+        camera's clip ("clip": (B, offsets, cams, H, W, 3)) with the frozen video encoder; or
+        from the privileged state's clip ("state_clip") in the ablation."""
+        if self.video is None:
+            return self.condition_mlp(self.projector(batch["state_clip"]))
         if "latent" in batch:
             latent = batch["latent"].float()
         else:
@@ -253,8 +320,9 @@ class StairPolicy(Policy):
         return self.act_on(tokens, self.query(tokens), batch["qpos"], generator)
 
     diagnostics_legend: ClassVar[str] = (
-        "true / shuffled: STAIR's chunk with the video condition of this / another frame; "
-        "match: cosine(predicted, true); spread: mean cosine between frames' conditions"
+        "true / shuffled / predicted: STAIR's chunk with the clip's condition of this frame / of another "
+        "frame / predicted by the query module (as at inference); match: cosine(predicted, true); "
+        "spread: mean cosine between frames' conditions (near 1: collapsed)"
     )
 
     @torch.no_grad()
@@ -279,6 +347,7 @@ class StairPolicy(Policy):
             "spread": float((flat @ flat.T)[others].mean()) if n > 1 else 1.0,
             "true_error": error(self.act_on(tokens, true, batch["qpos"], noise())),
             "shuffled_error": error(self.act_on(tokens, shuffled, batch["qpos"], noise())),
+            "predicted_error": error(self.act_on(tokens, predicted, batch["qpos"], noise())),
         }
 
     @torch.no_grad()
