@@ -99,6 +99,24 @@ def cmd_generate(args: argparse.Namespace) -> None:
         print(f"wrote {path}")
 
 
+def cmd_export(args: argparse.Namespace) -> None:
+    from stair_bench.data.lerobot import export_lerobot
+
+    files: list[Path] = []
+    for item in map(Path, args.inputs):
+        if item.is_dir():
+            found = sorted(f for f in item.rglob("*.h5") if ".parts" not in f.parts and not f.name.startswith("."))
+            if not found:
+                raise ConfigError(f"{item}: no demo files (*.h5) below it; write some with `stair-bench generate`")
+            files += found
+        elif item.exists():
+            files.append(item)
+        else:
+            raise ConfigError(f"{item}: no such file or folder")
+    for path in export_lerobot(files, args.out, args.fps, progress=not args.quiet):
+        print(f"wrote {path}")
+
+
 def cmd_stats(args: argparse.Namespace) -> None:
     from stair_bench.data.stats import file_stats, format_stats, plot_stats, public
 
@@ -327,6 +345,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--save", action="store_true", help="also write RUN/probe.json (read by `report`)")
     p.set_defaults(func=cmd_probe)
+
+    p = sub.add_parser("export", help="demo files as LeRobotDataset v3 folders, one per style")
+    p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="demo files, or folders searched for *.h5")
+    p.add_argument("--format", choices=["lerobot"], default="lerobot", help="the dataset format")
+    p.add_argument("--out", required=True, help="the datasets go to OUT/<style>/")
+    p.add_argument("--fps", type=int, help="must be the recording rate (30 Hz); the default")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")
     p.add_argument("files", nargs="+", metavar="FILE")

@@ -61,6 +61,11 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+def state_layout(task: type[Task]) -> tuple[str, ...]:
+    """The slots of a task's `state` observation, in order (each STATE_SLOT numbers)."""
+    return ("left_tcp", "right_tcp", *task.objects, "target", *(("scalars",) if task.scalar_names else ()))
+
+
 class StairBenchEnv(gym.Env):
     # "human" (MuJoCo's viewer) is offered only where a display exists.
     metadata: ClassVar[dict[str, Any]] = {
@@ -219,8 +224,7 @@ class StairBenchEnv(gym.Env):
     @property
     def state_layout(self) -> tuple[str, ...]:
         """The slots of the `state` observation, in order (each STATE_SLOT numbers)."""
-        task = self.task
-        return ("left_tcp", "right_tcp", *task.objects, "target", *(("scalars",) if task.scalar_names else ()))
+        return state_layout(type(self.task))
 
     def privileged_state(self) -> np.ndarray:
         """The `state` observation of the current simulator state (see the module docstring)."""

@@ -64,6 +64,9 @@ def test_stage_one_uses_the_clip_and_stage_two_recovers_part_of_it(source):
     policy.noise = torch.Generator().manual_seed(1)
     fit = _problem(512, g)
     policy.fit_statistics({"chunks": fit["actions"], "qpos": fit["qpos"], "state": fit["state"]})
+    if source == "video":  # as `prepare` does with the cached latents (the VAE stays at its init)
+        with torch.no_grad():
+            policy.latent_norm.fit(policy.video.encode(fit["clip"][:, :, 0]))
     opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=3e-3)
     test = _problem(256, torch.Generator().manual_seed(99))
 
@@ -87,3 +90,20 @@ def test_stage_one_uses_the_clip_and_stage_two_recovers_part_of_it(source):
     assert final["shuffled_error"] >= 1.5 * final["true_error"], final  # the expert still uses it
     midpoint = (final["true_error"] + final["shuffled_error"]) / 2
     assert final["predicted_error"] < midpoint, final
+
+
+def test_latent_statistics_travel_with_the_checkpoint():
+    """The standardiser is sized by its fit; a fresh model loads the fitted statistics (as
+    `probe` and `eval` rebuild a run) and standardises the same way."""
+    cfg = ModelConfig(n_tasks=1, horizon=H, dim=32, queries=4, query_layers=1, expert_layers=1, vae_base_dim=8)
+    torch.manual_seed(0)
+    trained = StairPolicy(cfg)
+    latents = 3 + 2 * torch.randn(40, 8, 3, 4, 4)
+    latents[:, 0] = 5.0  # an element constant over the data is not blown up
+    trained.latent_norm.fit(latents)
+    x = trained.latent_norm(latents)
+    assert x[:, 1:].mean().abs() < 0.05 and (x[:, 1:].std() - 1).abs() < 0.05 and not x[:, 0].any()
+    rebuilt = StairPolicy(cfg)
+    assert torch.equal(rebuilt.latent_norm(latents), latents)  # unfitted: passes latents through
+    rebuilt.load_state_dict(trained.state_dict())
+    assert torch.equal(rebuilt.latent_norm(latents), x)

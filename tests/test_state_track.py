@@ -81,9 +81,18 @@ def test_demo_files_record_the_state_and_the_dataset_pads_it(tmp_path):
     assert item["state"].shape == (72,) and "images" not in item and "clip" not in item
     np.testing.assert_array_equal(item["state"][:45].numpy(), stored[7])
     assert not item["state"][45:].any()
+    # the state clip (STAIR's ablation): state and joints at t + offsets, clamped to the demo
+    ds = DemoDataset(path, horizon=4, clip_offsets=(0, 3, 10_000), cameras=[], state_slots=8)
+    with DemoFile(path) as f:
+        qpos = f.demo(0)["obs/qpos"]
+    clip = ds[7]["state_clip"].numpy()
+    assert clip.shape == (3, 72 + 14)
+    np.testing.assert_array_equal(clip[1, :45], stored[10])
+    np.testing.assert_array_equal(clip[1, 72:], qpos[10])
+    np.testing.assert_array_equal(clip[2, 72:], qpos[-1])
 
 
-@pytest.mark.parametrize("policy", ["baseline", "stair"])
+@pytest.mark.parametrize("policy", ["baseline", "stair", "stair_state"])
 def test_a_state_track_run_trains_and_evaluates(policy, tmp_path_factory, capsys):
     out = tmp_path_factory.mktemp("runs")
     data = tmp_path_factory.getbasetemp() / "state-data"
@@ -98,6 +107,23 @@ def test_a_state_track_run_trains_and_evaluates(policy, tmp_path_factory, capsys
     assert config["model"]["observation"] == "state"
     if policy == "stair":  # the dynamic feature still comes from video: the primary camera's clip
         assert "video: small AutoencoderKLWan" in res["encoder"]
+    if policy == "stair_state":
+        assert "clip: privileged state" in res["encoder"]
+    probed = json.loads((results.parent / "probe.json").read_text())  # `run` probes what it evaluates
+    assert set(probed["tasks"]) == {"stack_bowls", "open_lock"}
+    if policy.startswith("stair"):  # Stage I's end kept, and its diagnostics probed beside the final model's
+        assert (results.parent / "stage1.pt").exists()
+        snap = probed["snapshots"]["stage1"]
+        assert snap["step"] == 10 and {"spread", "true_error", "shuffled_error"} <= set(snap["tasks"]["open_lock"])
+        assert {"spread", "predicted_error", "match"} <= set(probed["tasks"]["stack_bowls"])
+        assert ("vae_psnr" in probed["tasks"]["stack_bowls"]) == (policy == "stair")
+        assert (results.parent / "vae_reconstructions.png").exists() == (policy == "stair")
+        from stair_bench.harness.report import report
+
+        text = report(out, figures=False).read_text()
+        assert f"| {policy}/fluent | stage1 |" in text and f"| {policy}/fluent | final |" in text
+    else:
+        assert probed["snapshots"] == {}
     from stair_bench.data.reader import DemoFile
 
     with DemoFile(data / "smoke-state" / "stack_bowls" / "fluent.h5") as f:

@@ -108,6 +108,8 @@ def probe(
             snap_model, _, snap_step, _ = load_run(snap, "cpu")
             rows = _rows(snap_model, spec, files, frames, seed, dev, diagnostics_only=True)
             out["snapshots"][snap.stem] = {"step": snap_step, "tasks": rows}
+    if save and getattr(model, "video", None) is not None:
+        out["reconstructions"] = str(save_reconstructions(model, spec, files, folder / "vae_reconstructions.png"))
     if save:
         name = "probe_heldout.json" if demos is not None else "probe.json"
         text = json.dumps(out, indent=2)
@@ -115,10 +117,48 @@ def probe(
     return out
 
 
+def save_reconstructions(model, spec: RunSpec, files: dict[str, Path], path: Path) -> Path:
+    """A figure of the frozen video encoder at work: per task, one alignment-phase clip (top)
+    above its reconstruction (bottom), frame by frame; to see whether the gripper and the held
+    object survive the encoder."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from stair_bench.harness import setup
+    from stair_bench.paths import atomic_write
+
+    rows = []
+    for task, file in files.items():
+        ds = setup.dataset(spec, model, file, episodes=1)
+        phase = ds.demos[0]["phase"]
+        t = int(np.flatnonzero(phase == 1)[0]) if (phase == 1).any() else len(phase) // 2
+        video, rec = model.video.reconstruct(ds[t]["clip"][None, :, 0])
+        rows.append((task, video[0], rec[0]))  # (3, T, H, W)
+    frames = rows[0][1].shape[1]
+    fig, axes = plt.subplots(2 * len(rows), frames, figsize=(1.3 * frames, 2.6 * len(rows)), squeeze=False)
+    for i, (task, video, rec) in enumerate(rows):
+        for k in range(frames):
+            for j, v in enumerate((video, rec)):
+                ax = axes[2 * i + j, k]
+                ax.imshow(((v[:, k].permute(1, 2, 0).numpy() + 1) / 2).clip(0, 1))
+                ax.set_xticks([])
+                ax.set_yticks([])
+            axes[2 * i, k].set_title(f"+{model.clip_offsets[k]}" if k < len(model.clip_offsets) else "", fontsize=7)
+        axes[2 * i, 0].set_ylabel(f"{task}\nclip", fontsize=7)
+        axes[2 * i + 1, 0].set_ylabel("VAE", fontsize=7)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    plt.close(fig)
+    return path
+
+
 def _rows(
     model, spec: RunSpec, files: dict[str, Path], frames: int, seed: int, dev, diagnostics_only: bool = False
 ) -> dict[str, dict[str, Any]]:
     from stair_bench.harness import setup
+    from stair_bench.tasks import get_task
 
     rng = np.random.default_rng(seed)  # the same frames for every model probed
 
@@ -135,6 +175,7 @@ def _rows(
         aligned = torch.from_numpy(phase[idx] == 1).to(dev)
         b = {k: torch.stack([it[k] for it in items]).to(dev) for k in keys}
         b["task"] = torch.full((len(idx),), spec.task_index[task], device=dev)
+        b["instruction"] = [get_task(task).instruction] * len(idx)  # as inference batches carry it
         target, mask = b["actions"], b["action_mask"].float()
         row: dict[str, Any] = {"frames": len(idx), "alignment_frames": int(aligned.sum())}
         if not diagnostics_only:

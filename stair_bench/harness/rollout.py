@@ -5,6 +5,8 @@ and the partial credit a trial records.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -87,7 +89,8 @@ def drive(
     track = profile.observation
     if execution not in EXECUTIONS:
         raise ConfigError(f"execution must be one of {list(EXECUTIONS)}, got {execution!r}")
-    replan = max(1, model.cfg.horizon // 2) if execution == "receding" else 1
+    replan = model.steps_per_chunk if execution == "receding" else 1
+    model.reset()
     ensemble = TemporalEnsemble()
     success, steps, frames, queue = False, 0, [], []
     # How far a trial got, for partial credit: each key condition ever true, alignment reached.
@@ -96,7 +99,7 @@ def drive(
     terminated = False
     while steps < horizon and not success and not terminated:
         if steps % replan == 0:
-            batch = observation_batch(obs, track, task_index, dev)
+            batch = observation_batch(obs, track, task_index, dev, env.task.instruction)
             chunk = model.act(batch, generator=generator)[0].cpu().numpy()
             if execution == "ensemble":
                 ensemble.add(steps, chunk)
@@ -120,13 +123,24 @@ def drive(
     }
 
 
-def observation_batch(obs: dict[str, np.ndarray], track: dict, task_index: int, dev) -> dict[str, torch.Tensor]:
-    """A policy's inference batch (of one) from an env observation of the run's track."""
-    batch = {"qpos": torch.from_numpy(obs["qpos"])[None].to(dev), "task": torch.tensor([task_index], device=dev)}
+def observation_batch(
+    obs: dict[str, np.ndarray], track: dict, task_index: int, dev, instruction: str | None = None
+) -> dict[str, Any]:
+    """A policy's inference batch (of one) from an env observation of the run's track: qpos,
+    gripper_width, the task index and, for policies that read text, the `instruction` (a list
+    of one string); `state`, or `images` with their `cameras`, by the track."""
+    batch: dict[str, Any] = {
+        "qpos": torch.from_numpy(obs["qpos"])[None].to(dev),
+        "gripper_width": torch.from_numpy(obs["gripper_width"])[None].to(dev),
+        "task": torch.tensor([task_index], device=dev),
+    }
+    if instruction is not None:
+        batch["instruction"] = [instruction]
     if track["mode"] == "state":
         batch["state"] = torch.from_numpy(obs["state"])[None].to(dev)
     else:
         batch["images"] = torch.from_numpy(np.stack([obs[f"{c}_image"] for c in track["cameras"]]))[None].to(dev)
+        batch["cameras"] = list(track["cameras"])  # the images' order
     return batch
 
 

@@ -70,7 +70,9 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
     prof, seed = spec.profile, spec.seed
     write_config(run, spec)
     config = spec.to_json()
-    opt = torch.optim.AdamW(model.parameters(), lr=prof.lr, weight_decay=1e-4)
+    # (a policy trained elsewhere may hold no parameters: a placeholder keeps the checkpoint's shape)
+    params = list(model.parameters()) or [torch.nn.Parameter(torch.zeros(()))]
+    opt = torch.optim.AdamW(params, lr=prof.lr, weight_decay=1e-4)
     # the policy's training randomness, checkpointed: resume is bit-exact on any device
     model.noise = torch.Generator(device=dev).manual_seed(seed)
     step = 0
@@ -96,11 +98,14 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
     if logged:
         with open(run / "log.jsonl", "a") as log:
             log.write(json.dumps({"step": step, **logged}) + "\n")
-    bar = tqdm(total=prof.steps, initial=step, desc=desc, disable=not progress)
+    total = prof.steps if model.trainable else 0  # a policy trained elsewhere: recorded, not trained
+    if total == 0 and not ckpt.exists():
+        _save(ckpt, model, opt, batches, step, config)
+    bar = tqdm(total=total, initial=step, desc=desc, disable=not progress)
     try:
         with open(run / "log.jsonl", "a") as log:
             t0, n0 = time.perf_counter(), step
-            while step < prof.steps:
+            while step < total:
                 phase = model.training_phase
                 model.on_step(step, prof.steps)
                 snapshot = run / f"{phase}.pt"
@@ -114,11 +119,11 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
                 step += 1
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss:.4f}")
-                if step % 10 == 0 or step == prof.steps:
+                if step % 10 == 0 or step == total:
                     rate = (step - n0) * prof.batch_size / max(time.perf_counter() - t0, 1e-9)
                     log.write(json.dumps({"step": step, "loss": loss, "samples_per_s": rate}) + "\n")
                     log.flush()
-                if step % prof.checkpoint_every == 0 or step == prof.steps:
+                if step % prof.checkpoint_every == 0 or step == total:
                     _save(ckpt, model, opt, batches, step, config)
     finally:
         bar.close()

@@ -90,6 +90,9 @@ class Policy(nn.Module):
     batch_keys: tuple[str, ...] = ("images", "qpos", "actions", "action_mask")
     #: Frames of the video clip each item carries, in control steps from the current one.
     clip_offsets: tuple[int, ...] = (0,)
+    #: False for a policy trained elsewhere (an adapter around outside weights): `train` then
+    #: records the run and its checkpoint without a training step, so `eval` can run it.
+    trainable: ClassVar[bool] = True
 
     def __init__(self, cfg: ModelConfig, options: PolicyConfig | None = None) -> None:
         super().__init__()
@@ -134,6 +137,16 @@ class Policy(nn.Module):
 
     def on_step(self, step: int, total: int) -> None:
         """Before each training step (stage switches); also after a resume, at its step."""
+
+    def reset(self) -> None:
+        """At the start of every evaluation episode (a policy with its own action queue or
+        history clears it here)."""
+
+    @property
+    def steps_per_chunk(self) -> int:
+        """How many actions of each chunk evaluation executes before it asks again (receding
+        execution): half the chunk by default; 1 for a policy that keeps its own queue."""
+        return max(1, self.cfg.horizon // 2)
 
     @property
     def training_phase(self) -> str:

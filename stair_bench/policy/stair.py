@@ -8,7 +8,9 @@
   across the chunk), then a Q-Former -> K tokens; an MLP turns them into the dynamic condition.
   With `motion` (a deviation, on by default) the projector sees the clip's first latent frame
   and each later frame's change from it: a static scene then adds nothing to the later
-  frames, and what changes is the gripper and the held object.
+  frames, and what changes is the gripper and the held object. With `standardize` (a
+  deviation, on by default) the latents are first standardised per element over the
+  training clips, so that what every clip shares does not set the condition's direction.
 * `clip_source = "state"` (an ablation): the clip's frames are the privileged state and
   joints at the same offsets, standardised (a fixed encoder) and read by an MLP; it tells a
   failure of the video encoder from one of the method.
@@ -52,6 +54,7 @@ class StairConfig(PolicyConfig):
     cache_latents: bool = True  # encode every training clip once with the frozen VAE (float16, in memory)
     vae_lr_scale: float = 3.0  # the small VAE's pre-training learning rate, in units of the profile's
     clip_source: str = "video"  # "video" (the paper) or "state": the clip as privileged state (ablation)
+    standardize: bool = True  # clip latents standardised per element over the training clips
     motion: bool = True  # the projector sees the first frame and each later frame's change from it
     table: ClassVar[str] = "stair"
 
@@ -116,6 +119,13 @@ class VideoEncoder(nn.Module):
         rec = self.vae.decode(dist.sample(generator)).sample
         return F.mse_loss(rec, video) + 1e-6 * dist.kl().mean()
 
+    @torch.no_grad()
+    def reconstruct(self, clip: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The clip as the VAE sees it and its reconstruction from the latent mean, both
+        (B, 3, T, H, W) in [-1, 1]."""
+        video = self.to_video(clip)
+        return video, self.vae.decode(self.vae.encode(video).latent_dist.mean).sample.clamp(-1, 1)
+
     def freeze(self) -> None:
         self.vae.requires_grad_(False)
         self.vae.eval()
@@ -125,6 +135,40 @@ def motion_frames(x: torch.Tensor, dim: int) -> torch.Tensor:
     """The first frame along `dim` and each later frame's change from it."""
     first = x.narrow(dim, 0, 1)
     return torch.cat([first, x.narrow(dim, 1, x.shape[dim] - 1) - first], dim=dim)
+
+
+class LatentStandardizer(nn.Module):
+    """Per-element standardisation of clip latents (z, T', h, w) with statistics of the training
+    clips (`fit`): what every clip shares (the static scene, the VAE's own biases) becomes zero
+    and the projector sees how this clip differs from the others. Before `fit` it passes
+    latents through; its statistics are buffers, sized by `fit` or by the checkpoint."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(0))
+        self.register_buffer("std", torch.ones(0))
+
+    def fit(self, latents: torch.Tensor) -> None:
+        x = latents.float()
+        self.mean = x.mean(0)
+        std = x.std(0)
+        # an element (nearly) constant over the data is not blown up: a tenth of the typical spread
+        self.std = std.clamp(min=0.1 * float(std.mean()) + 1e-6)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        for key in ("mean", "std"):
+            if prefix + key in state_dict:
+                setattr(self, key, torch.empty_like(state_dict[prefix + key]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        return latent if self.mean.numel() == 0 else (latent - self.mean) / self.std
+
+
+def reconstruction_psnr(video: torch.Tensor, reconstruction: torch.Tensor) -> float:
+    """PSNR [dB] of a reconstruction of videos in [-1, 1] (peak-to-peak 2)."""
+    mse = float((video - reconstruction).pow(2).mean())
+    return 10 * float(np.log10(4.0 / max(mse, 1e-12)))
 
 
 class Projector(nn.Module):
@@ -184,6 +228,7 @@ class StairPolicy(Policy):
         else:  # on either track the clip is video
             self.batch_keys = (*self.batch_keys, "clip")
             self.video = VideoEncoder(opts.vae_path or None, base_dim=cfg.vae_base_dim, size=cfg.video_size)
+            self.latent_norm = LatentStandardizer()
             self.projector = Projector(
                 self.video.z_dim, cfg.dim, cfg.queries, cfg.query_layers, cfg.heads, opts.motion
             )  # fmt: skip
@@ -224,7 +269,13 @@ class StairPolicy(Policy):
             )
             log = {"vae_steps": budget.pretrain_steps, "vae_reconstruction_loss": loss}
         if self.options.cache_latents:
-            data.attach("latent", self.cache_latents(data), replaces="clip")
+            latents = self.cache_latents(data)
+            data.attach("latent", latents, replaces="clip")
+        else:  # statistics from a few batches' clips
+            with torch.no_grad():
+                latents = torch.cat([self.video.encode(data.next()["clip"][:, :, 0]) for _ in range(8)])
+        if self.options.standardize:
+            self.latent_norm.fit(latents)
         return log
 
     def on_step(self, step: int, total: int) -> None:
@@ -288,7 +339,7 @@ class StairPolicy(Policy):
         else:
             with torch.no_grad():
                 latent = self.video.encode(batch["clip"][:, :, 0])
-        return self.condition_mlp(self.projector(latent))
+        return self.condition_mlp(self.projector(self.latent_norm(latent)))
 
     @staticmethod
     def expert_condition(cond: torch.Tensor) -> torch.Tensor:
@@ -322,7 +373,8 @@ class StairPolicy(Policy):
     diagnostics_legend: ClassVar[str] = (
         "true / shuffled / predicted: STAIR's chunk with the clip's condition of this frame / of another "
         "frame / predicted by the query module (as at inference); match: cosine(predicted, true); "
-        "spread: mean cosine between frames' conditions (near 1: collapsed)"
+        "spread: mean cosine between frames' conditions (near 1: collapsed); vae_psnr: the frozen video "
+        "encoder's reconstruction of the clips [dB]"
     )
 
     @torch.no_grad()
@@ -342,13 +394,16 @@ class StairPolicy(Policy):
         flat = F.normalize(true.flatten(1), dim=-1)
         others = ~torch.eye(n, dtype=torch.bool, device=true.device)
         shuffled = true[torch.roll(torch.arange(n), 1)]  # every frame gets another's
-        return {
+        out = {
             "match": float(F.cosine_similarity(predicted, true, dim=-1).mean()),
             "spread": float((flat @ flat.T)[others].mean()) if n > 1 else 1.0,
             "true_error": error(self.act_on(tokens, true, batch["qpos"], noise())),
             "shuffled_error": error(self.act_on(tokens, shuffled, batch["qpos"], noise())),
             "predicted_error": error(self.act_on(tokens, predicted, batch["qpos"], noise())),
         }
+        if self.video is not None and "clip" in batch:
+            out["vae_psnr"] = reconstruction_psnr(*self.video.reconstruct(batch["clip"][:, :, 0]))
+        return out
 
     @torch.no_grad()
     def act_on(
