@@ -46,6 +46,22 @@ def test_a_trial_is_a_function_of_seed_and_offset(envs):
     assert recovery.start(env, SEED, 1)["direction"] == a["direction"]  # one direction per seed, every m
 
 
+def test_an_image_track_handover_is_planned_without_rendering(envs, monkeypatch):
+    """The plan to the hand-over runs on a state-only env; the image env only restores it (and
+    renders the trial's own frames)."""
+    image_env = StairBenchEnv("stack_lego", obs_mode="rgb", image_size=32, cameras=("primary",))
+    renders = []
+    monkeypatch.setattr(image_env, "render_camera", lambda *a, **k: renders.append(a) or np.zeros((32, 32, 3)))
+    recovery._HANDOVERS.clear()
+    on_image = recovery.start(image_env, SEED, 2)
+    q_image = image_env.data.qpos.copy()
+    assert len(renders) <= 2  # not one per plan step (the plan runs ~200 of them)
+    recovery._HANDOVERS.clear()
+    on_state = recovery.start(envs["stack_lego"], SEED, 2)
+    assert on_image == on_state and np.allclose(q_image, envs["stack_lego"].data.qpos, atol=1e-9)
+    image_env.close()
+
+
 @pytest.mark.parametrize("task", PAPER_TASKS)
 def test_the_scripted_fluent_demonstrator_finishes_from_the_nominal_handover(task):
     r = recovery.scripted_trial(task, "fluent", SEED, 0)

@@ -20,9 +20,18 @@ from __future__ import annotations
 
 import itertools
 
+import mujoco
 import numpy as np
 
-from stair_bench.demos.handover import Handover, NoHandoverError, perturb, perturbation, restore, run_to_handover
+from stair_bench.demos.handover import (
+    STATE_SPEC,
+    Handover,
+    NoHandoverError,
+    perturb,
+    perturbation,
+    restore,
+    run_to_handover,
+)
 from stair_bench.env import StairBenchEnv
 from stair_bench.harness.rollout import drive, make_env, table
 
@@ -54,20 +63,44 @@ def recovery_horizon(task: str) -> int:
 
 
 _HANDOVERS: dict[tuple[str, int], tuple[np.ndarray, object]] = {}  # per process: (task, seed) -> state
+_PLANNERS: dict[str, StairBenchEnv] = {}  # per process: a state-only env per task, for the hand-overs
+
+
+def _planner(env: StairBenchEnv) -> StairBenchEnv:
+    """Where a hand-over is computed: `env` itself on the state track; on the image track a
+    state-only env of the same task (the plan renders nothing there; the physics state is the
+    same size and is restored into `env`)."""
+    if env.obs_mode == "state":
+        return env
+    name = env.task.name
+    if name not in _PLANNERS:
+        _PLANNERS[name] = StairBenchEnv(name, obs_mode="state")
+    planner = _PLANNERS[name]
+    sizes = {mujoco.mj_stateSize(e.model, STATE_SPEC) for e in (env, planner)}
+    return planner if len(sizes) == 1 else env
 
 
 def start(env: StairBenchEnv, seed: int, m: float) -> dict:
     """Put `env` at trial (seed, m)'s perturbed hand-over; returns what the trial records of it.
     The nominal hand-over of a seed is computed once per process and restored after."""
     key = (env.task.name, seed)
+    planner = _planner(env)
     if key not in _HANDOVERS:
-        h = run_to_handover(env, seed)
+        h = run_to_handover(planner, seed)
         _HANDOVERS[key] = (h.state, h.insertion)
     state, ins = _HANDOVERS[key]
     env.reset(seed=seed)  # the episode's bookkeeping; the state is then the hand-over's
-    restore(env, state)
+    if planner is not env:
+        planner.reset(seed=seed)
+    restore(planner, state)
     spec = perturbation(ins, m, seed)
-    return {**spec, **perturb(env, ins, spec), "handover_pose_error": [float(x) for x in env.task.pose_error(env.data)]}
+    record = {**spec, **perturb(planner, ins, spec)}
+    record["handover_pose_error"] = [float(x) for x in planner.task.pose_error(planner.data)]
+    if planner is not env:  # the perturbed state, moved into the trial's env
+        moved = np.empty(mujoco.mj_stateSize(planner.model, STATE_SPEC))
+        mujoco.mj_getState(planner.model, planner.data, moved, STATE_SPEC)
+        restore(env, moved)
+    return record
 
 
 def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
