@@ -177,7 +177,10 @@ class Projector(nn.Module):
     def __init__(self, z_dim: int, dim: int, n_queries: int, layers: int, heads: int, motion: bool = True) -> None:
         super().__init__()
         self.motion = motion
-        self.conv = nn.Sequential(nn.Conv3d(z_dim, dim, 3, padding=1), nn.GroupNorm(8, dim), nn.SiLU())
+        # stride 2 in space: a quarter of the tokens for the Q-Former (it was 60% of a STAIR step on a CPU)
+        self.conv = nn.Sequential(
+            nn.Conv3d(z_dim, dim, 3, stride=(1, 2, 2), padding=1), nn.GroupNorm(8, dim), nn.SiLU()
+        )
         self.qformer = QFormer(dim, n_queries, layers, heads)
 
     def forward(self, latent: torch.Tensor) -> torch.Tensor:
