@@ -275,3 +275,35 @@ def test_a_number_constant_in_the_data_is_not_blown_up_by_its_tiny_std():
     assert drifted <= 0.1 + 1e-6
     qnorm = Normalizer(14, QPOS_STD_FLOOR).fit(torch.zeros(100, 14))
     assert qnorm(torch.full((1, 14), 1e-3)).abs().max().item() <= 0.1 + 1e-6
+
+
+def test_augmentation_shifts_and_jitters_reproducibly_and_only_in_training():
+    from stair_bench.policy.augment import augment_images
+    from stair_bench.policy.models import ChunkPolicy, ModelConfig
+
+    images = torch.zeros(2, 3, 16, 16, 3, dtype=torch.uint8)
+    images[..., 6:10, 6:10, :] = 200  # a bright square in the middle of every view
+    a = augment_images(images, torch.Generator().manual_seed(3), pad=4, jitter=0.0)
+    b = augment_images(images, torch.Generator().manual_seed(3), pad=4, jitter=0.0)
+    assert a.shape == images.shape and a.dtype == torch.uint8 and torch.equal(a, b)
+    ys, xs = [], []
+    for img in a.reshape(6, 16, 16, 3):
+        rows, cols = torch.nonzero(img[..., 0] == 200, as_tuple=True)
+        assert len(rows) == 16  # the square survives whole, shifted by at most the pad
+        ys.append(int(rows.min()))
+        xs.append(int(cols.min()))
+    assert all(2 <= v <= 10 for v in ys + xs) and len(set(zip(ys, xs, strict=True))) > 1
+    jittered = augment_images(images, torch.Generator().manual_seed(4), pad=0, jitter=0.1)
+    ratio = jittered.float().mean(dim=(1, 2, 3, 4)) / images.float().mean(dim=(1, 2, 3, 4))
+    assert ((ratio > 0.85) & (ratio < 1.15)).all() and not torch.equal(jittered, images)
+
+    cfg = ModelConfig(n_tasks=6, horizon=8, dim=32, cnn_width=8, queries=4, query_layers=1, expert_layers=1)
+    policy = ChunkPolicy(cfg)
+    policy.noise = torch.Generator().manual_seed(0)
+    batch = {**_batch(), "images": images[:1].expand(3, -1, -1, -1, -1).contiguous()}
+    assert not torch.equal(policy.augmented(batch)["images"], batch["images"])  # training mode
+    policy.eval()
+    assert policy.augmented(batch) is batch
+    policy.train()
+    off = ChunkPolicy(ModelConfig(**{**cfg.__dict__, "augment": False}))
+    assert off.augmented(batch) is batch

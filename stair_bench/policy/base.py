@@ -41,6 +41,7 @@ class ModelConfig:
     video_size: int = 0  # STAIR clips resized to this before the VAE (0: the images' size)
     observation: str = "rgb"  # the track: "rgb" (camera images) or "state" (the privileged state)
     state_slots: int = 8  # state track: slots of 9 numbers a state is padded to (the largest task has 7)
+    augment: bool = True  # image track: random shift + colour jitter of training images (policy/augment.py)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +107,16 @@ class Policy(nn.Module):
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         """The training loss of a batch (a scalar)."""
         raise NotImplementedError
+
+    def augmented(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The batch with its observation images augmented (random shift, colour jitter) when
+        training with `cfg.augment`; unchanged otherwise (evaluation, probes, the state track).
+        Built-in policies call it at the top of `loss`."""
+        if not (self.training and self.cfg.augment and "images" in batch):
+            return batch
+        from stair_bench.policy.augment import augment_images
+
+        return {**batch, "images": augment_images(batch["images"], self.noise)}
 
     def act(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Action chunks (B, H, 14) in the env's units from observations alone."""

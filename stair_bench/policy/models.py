@@ -112,6 +112,7 @@ class ChunkPolicy(Policy):
         return torch.cat([tokens, self.query(tokens)], dim=1)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        batch = self.augmented(batch)
         actions = self.action_norm.encode(batch["actions"], batch["qpos"])
         per_sample = self.flow.loss(self.expert, actions, self.context(batch), batch.get("action_mask"), self.noise)
         return weighted_mean(per_sample, batch.get("weight"))
@@ -143,6 +144,7 @@ class BCPolicy(Policy):
         return self.head(tokens.flatten(1)).view(-1, self.cfg.horizon, self.cfg.action_dim)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        batch = self.augmented(batch)
         err = (self._predict(batch) - self.action_norm.encode(batch["actions"], batch["qpos"])).pow(2).mean(dim=-1)
         mask = batch.get("action_mask")
         per_sample = err.mean(-1) if mask is None else (err * mask).sum(-1) / mask.float().sum(-1).clamp(min=1)

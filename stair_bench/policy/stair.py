@@ -353,6 +353,7 @@ class StairPolicy(Policy):
         return F.normalize(cond, dim=-1) * cond.shape[-1] ** 0.5
 
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        batch = self.augmented(batch)  # the observation's images; the clip stays as recorded
         tokens = self.encoder(batch, self.qpos_norm(batch["qpos"]))
         actions = self.action_norm.encode(batch["actions"], batch["qpos"])
         mask = batch.get("action_mask")
