@@ -101,6 +101,8 @@ def test_a_state_track_run_trains_and_evaluates(policy, tmp_path_factory, capsys
     (results,) = out.glob("*/results.json")
     res = json.loads(results.read_text())
     assert res["profile"] == "smoke-state" and len(res["trials"]) == 2
+    cost = res["compute"]  # what the row cost: 20 steps of 8, two rollouts
+    assert cost["train_samples"] == 160 and cost["train_wall_s"] > 0 and cost["eval"]["rollout_s"] > 0
     assert res["encoder"].startswith("observation: privileged state")
     config = json.loads((results.parent / "config.json").read_text())
     assert config["observation"] == {"mode": "state", "image_size": 32, "cameras": ["primary"]}
@@ -122,6 +124,7 @@ def test_a_state_track_run_trains_and_evaluates(policy, tmp_path_factory, capsys
 
         text = report(out, figures=False).read_text()
         assert f"| {policy}/fluent | stage1 |" in text and f"| {policy}/fluent | final |" in text
+        assert "### What each row cost" in text and f"| {policy}/fluent | 0.00 M |" in text
     else:
         assert probed["snapshots"] == {}
     from stair_bench.data.reader import DemoFile

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import platform
+import time
 from pathlib import Path
 
 import torch
@@ -45,6 +46,7 @@ def _trial(job: tuple) -> dict:
     from stair_bench.video import write_video
 
     checkpoint, device, task, seed, video, execution, m = job
+    t0 = time.perf_counter()
     if checkpoint not in _LOADED:
         _LOADED[checkpoint] = load_run(checkpoint, device)
     model, spec, _, dev = _LOADED[checkpoint]
@@ -56,6 +58,7 @@ def _trial(job: tuple) -> dict:
     if video and frames:
         run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
         write_video(run / "videos" / (f"{task}-{seed}.mp4" if m is None else f"{task}-{seed}-m{m}.mp4"), frames)
+    r["_wall_s"] = time.perf_counter() - t0  # the rollout's seconds (kept out of the trial: runs compare trials)
     return r
 
 
@@ -95,8 +98,8 @@ def evaluate(
                 for m in offsets]  # fmt: skip
     key = {"config_hash": spec.hash, "step": step, "execution": execution, "protocol": protocol, "video": video}
     with exclusive(run, "stair-bench eval"):
-        results = _run_trials(jobs, run / JOURNAL, key, workers, progress)
-        path = _write_results(run, spec, step, execution, results, protocol)
+        results, seconds = _run_trials(jobs, run / JOURNAL, key, workers, progress)
+        path = _write_results(run, spec, step, execution, results, protocol, {"rollout_s": seconds, "workers": workers})
         (run / JOURNAL).unlink(missing_ok=True)  # resume-only: a later eval rolls out again
     return path
 
@@ -109,9 +112,9 @@ def _trial_id(task: str, seed: int, m) -> tuple:
     return (task, seed, m)
 
 
-def _read_journal(journal: Path, key: dict) -> dict[tuple[str, int], dict]:
+def _read_journal(journal: Path, key: dict, seconds: dict | None = None) -> dict[tuple[str, int], dict]:
     """The finished trials a journal holds for this checkpoint and execution, by (task, seed);
-    a torn last line (a kill mid-write) is ignored."""
+    a torn last line (a kill mid-write) is ignored. Their rollout seconds go into `seconds`."""
     done = {}
     if journal.exists():
         for line in journal.read_text().splitlines():
@@ -122,15 +125,19 @@ def _read_journal(journal: Path, key: dict) -> dict[tuple[str, int], dict]:
             if row.get("key") == key:
                 t = row["trial"]
                 done[_trial_id(t["task"], t["seed"], t.get("m"))] = t
+                if seconds is not None:
+                    seconds[_trial_id(t["task"], t["seed"], t.get("m"))] = row.get("wall_s", 0.0)
     return done
 
 
-def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progress: bool) -> list[dict]:
+def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progress: bool) -> tuple[list[dict], float]:
     """Every job's trial, in job order: taken from the journal where it already ran, else
-    rolled out and appended to the journal (flushed) as it finishes."""
+    rolled out and appended to the journal (flushed) as it finishes; and the rollouts' total
+    seconds (summed over workers, across resumes)."""
     from tqdm import tqdm
 
-    done = _read_journal(journal, key)
+    seconds: dict = {}
+    done = _read_journal(journal, key, seconds)
     todo = [j for j in jobs if _trial_id(j[2], j[3], j[6]) not in done]
     if journal.exists() and journal.stat().st_size and not journal.read_bytes().endswith(b"\n"):
         with open(journal, "a") as log:  # end a torn line, so the next trial starts its own
@@ -141,14 +148,19 @@ def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progr
         stream = results(_trial, todo, n, "eval", lambda: f"{len(done)} finished trials are kept in {journal}",
                          ordered=False, initializer=torch.set_num_threads, initargs=(1,))  # fmt: skip
         for _, r in stream:
+            wall = r.pop("_wall_s", 0.0)
             done[_trial_id(r["task"], r["seed"], r.get("m"))] = r
-            log.write(json.dumps({"key": key, "trial": r}) + "\n")
+            seconds[_trial_id(r["task"], r["seed"], r.get("m"))] = wall
+            log.write(json.dumps({"key": key, "trial": r, "wall_s": wall}) + "\n")
             log.flush()
             bar.update(1)
-    return [done[_trial_id(j[2], j[3], j[6])] for j in jobs]
+    ids = [_trial_id(j[2], j[3], j[6]) for j in jobs]
+    return [done[i] for i in ids], float(sum(seconds.get(i, 0.0) for i in ids))
 
 
-def _write_results(run: Path, spec, step: int, execution: str, results: list[dict], protocol: str = "full") -> Path:
+def _write_results(
+    run: Path, spec, step: int, execution: str, results: list[dict], protocol: str = "full", compute: dict | None = None
+) -> Path:
     import mujoco
 
     from stair_bench import __version__
@@ -171,12 +183,37 @@ def _write_results(run: Path, spec, step: int, execution: str, results: list[dic
             "python": platform.python_version(),
         },
         "protocol": protocol,
+        "compute": {**train_compute(run, profile.batch_size), "eval": compute or {}},  # what the row cost, for planning
         "trials": results,
         "table": table(results) if protocol == "full" else recovery_table(results),
     }
     path = run / ("results.json" if protocol == "full" else "results_recovery.json")
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps(out, indent=2)))
     return path
+
+
+def train_compute(run: Path, batch_size: int) -> dict:
+    """Training's cost from the run's log: samples drawn and wall seconds (logged `wall_s`
+    across resumes; for logs without it, samples / the last logged rate, marked estimated)."""
+    log = run / "log.jsonl"
+    rows = []
+    if log.exists():
+        for line in log.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if "samples_per_s" in row:
+                rows.append(row)
+    if not rows:
+        return {}
+    last = rows[-1]
+    out = {"train_steps": last["step"], "train_samples": last["step"] * batch_size}
+    if "wall_s" in last:
+        out["train_wall_s"] = last["wall_s"]
+    elif last["samples_per_s"] > 0:
+        out["train_wall_s_estimated"] = last["step"] * batch_size / last["samples_per_s"]
+    return out
 
 
 def format_recovery(res: dict) -> str:

@@ -56,8 +56,11 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
             trials = res["trials"]
         except (json.JSONDecodeError, KeyError, TypeError) as e:
             raise ConfigError(f"{path}: not a stair-bench results file ({e}); rerun `stair-bench eval`") from None
-        cell = cells.setdefault(key, {"trials": [], "runs": [], "data_files": set(), "train_steps": set()})
+        cell = cells.setdefault(
+            key, {"trials": [], "runs": [], "data_files": set(), "train_steps": set(), "compute": []}
+        )
         cell["trials"] += trials
+        cell["compute"].append({**res.get("compute", {}), "trials": len(trials)})
         cell["runs"].append(str(path.parent))
         cell["data_files"].update(res.get("data_files", []))
         cell["train_steps"].add(res.get("train_steps"))
@@ -193,6 +196,27 @@ def plot_losses(cells: dict[str, dict], out: Path, title: str) -> bool:
         atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     return bool(drawn)
+
+
+def _minutes(seconds: float | None, estimated: bool = False) -> str:
+    return "-" if seconds is None else f"{'~' if estimated else ''}{seconds / 60:.0f} min"
+
+
+def compute_lines(named: dict[str, dict]) -> list[str]:
+    """Per cell and run: training samples and wall time, evaluation trials and rollout time."""
+    out = ["| row | training samples | training wall | eval trials | eval rollouts (worker time) | workers |",
+           "|---|---|---|---|---|---|"]  # fmt: skip
+    for name, c in sorted(named.items()):
+        for comp in c.get("compute", []):
+            if not comp.get("train_samples") and not comp.get("eval"):
+                continue
+            wall = comp.get("train_wall_s", comp.get("train_wall_s_estimated"))
+            ev = comp.get("eval", {})
+            samples = comp.get("train_samples")
+            train = f"{samples / 1e6:.2f} M | {_minutes(wall, 'train_wall_s' not in comp)}" if samples else "- | -"
+            evaluation = f"{comp['trials']} | {_minutes(ev.get('rollout_s'))} | {ev.get('workers', '-')}"
+            out.append(f"| {name} | {train} | {evaluation} |")
+    return out if len(out) > 2 else []
 
 
 FEATURE_KEYS = ("spread", "true_error", "shuffled_error", "predicted_error", "match")
@@ -446,6 +470,18 @@ def report(
                 "expert uses the feature) and predicted lies nearer true than shuffled.",
                 "",
                 *feature,
+                "",
+            ]
+        cost = compute_lines(named)
+        if cost:
+            lines += [
+                "### What each row cost",
+                "",
+                "Training: samples drawn (steps x batch) and wall time (~: estimated from the logged rate, "
+                "for runs logged before wall time was); evaluation: trials and the rollouts' seconds summed over "
+                "workers (wall time is about that over the workers).",
+                "",
+                *cost,
                 "",
             ]
         progress_lines = progress_table(named, t2 + [n for n in TABLE1 if n in rates])

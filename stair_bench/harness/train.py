@@ -75,7 +75,7 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
     opt = torch.optim.AdamW(params, lr=prof.lr, weight_decay=1e-4)
     # the policy's training randomness, checkpointed: resume is bit-exact on any device
     model.noise = torch.Generator(device=dev).manual_seed(seed)
-    step = 0
+    step, wall0 = 0, 0.0  # wall0: training seconds before this process (resumes add up)
     ckpt = run / "checkpoint.pt"
     fresh = not ckpt.exists()
     if not fresh:
@@ -94,13 +94,14 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
         torch.set_rng_state(state["torch_rng"].cpu())
         model.noise.set_state(state["noise"].cpu())  # RNG states are CPU tensors on any device
         step = state["step"]
+        wall0 = float(state.get("wall_s", 0.0))
     logged = model.prepare(batches, prof.budget, fresh)
     if logged:
         with open(run / "log.jsonl", "a") as log:
             log.write(json.dumps({"step": step, **logged}) + "\n")
     total = prof.steps if model.trainable else 0  # a policy trained elsewhere: recorded, not trained
     if total == 0 and not ckpt.exists():
-        _save(ckpt, model, opt, batches, step, config)
+        _save(ckpt, model, opt, batches, step, config, 0.0)
     bar = tqdm(total=total, initial=step, desc=desc, disable=not progress)
     try:
         with open(run / "log.jsonl", "a") as log:
@@ -121,10 +122,11 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
                 bar.set_postfix(loss=f"{loss:.4f}")
                 if step % 10 == 0 or step == total:
                     rate = (step - n0) * prof.batch_size / max(time.perf_counter() - t0, 1e-9)
-                    log.write(json.dumps({"step": step, "loss": loss, "samples_per_s": rate}) + "\n")
+                    wall = wall0 + time.perf_counter() - t0
+                    log.write(json.dumps({"step": step, "loss": loss, "samples_per_s": rate, "wall_s": wall}) + "\n")
                     log.flush()
                 if step % prof.checkpoint_every == 0 or step == total:
-                    _save(ckpt, model, opt, batches, step, config)
+                    _save(ckpt, model, opt, batches, step, config, wall0 + time.perf_counter() - t0)
     finally:
         bar.close()
 
@@ -147,7 +149,7 @@ def train_step(model, opt, batch: dict[str, torch.Tensor], lr: float, where: str
     return loss.item()
 
 
-def _save(path: Path, model, opt, batches, step: int, config: dict) -> None:
+def _save(path: Path, model, opt, batches, step: int, config: dict, wall_s: float) -> None:
     save_checkpoint(
         path,
         {
@@ -159,6 +161,7 @@ def _save(path: Path, model, opt, batches, step: int, config: dict) -> None:
             "noise_device": model.noise.device.type,
             "step": step,
             "config": config,
+            "wall_s": wall_s,  # training seconds so far, over every resume
         },
     )
 
