@@ -251,6 +251,14 @@ def cmd_view(args: argparse.Namespace) -> None:
 def cmd_bench(args: argparse.Namespace) -> None:
     from stair_bench.bench import format_bench, run_bench
 
+    if args.cameras:
+        from stair_bench.footprint import footprint, format_footprints, summarize
+        from stair_bench.tasks import get_task, paper_tasks
+
+        tasks = [t.name for t in paper_tasks()] if args.task == "lift_block" else [get_task(args.task).name]
+        summaries = [summarize(t, footprint(t, range(args.seeds), args.image_size)) for t in tasks]
+        print(json.dumps(summaries, indent=2) if args.json else format_footprints(summaries, args.image_size))
+        return
     if args.generation:
         from stair_bench.bench import bench_generation
 
@@ -399,6 +407,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="measure training samples/s, inference ms per chunk and rollout steps/s of these presets instead",
     )
     p.add_argument("--profile", default="cpu", help="with --policies: the model size and batch to measure")
+    p.add_argument(
+        "--cameras",
+        action="store_true",
+        help="the cameras' pixel footprints of every paper task (or --task) at reset and at the hand-over, "
+        "at --image-size (give 64 for the cpu profile's), over --seeds",
+    )
+    p.add_argument("--seeds", type=int, default=20, help="with --cameras: seeds per task")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
     return parser

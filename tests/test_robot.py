@@ -89,3 +89,18 @@ def test_missing_model_names_menagerie_root(monkeypatch, tmp_path):
 def test_look_at_rejects_parallel_up():
     with pytest.raises(robot.ConfigError, match="parallel"):
         robot.look_at_xyaxes(np.zeros(3), np.array([0, 0, -1.0]), np.array([0, 0, 1.0]))
+
+
+def test_camera_footprints_count_each_objects_pixels_from_segmentation():
+    """`bench --cameras`: the held bowl and the large bowl are in the acting wrist view at the
+    hand-over, counts are per object and never exceed the image."""
+    from stair_bench.footprint import footprint, summarize
+
+    (row,) = footprint("stack_bowls", [0], image_size=32)
+    for cam, view in row["reset"].items():
+        assert 0.0 < view["filled"] <= 1.0, cam
+        assert sum(view["pixels"].values()) <= 32 * 32
+    assert row["reset"]["primary"]["pixels"]["large_bowl"] > 0
+    assert row["alignment"]["side"] == "right" and row["alignment"]["held"] > 0 and row["alignment"]["target"] > 0
+    s = summarize("stack_bowls", [row])
+    assert s["alignment_held_px_min"] == row["alignment"]["held"] and s["seeds"] == 1

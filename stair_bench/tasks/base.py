@@ -66,6 +66,8 @@ class Task(abc.ABC):
     #: The task's free-moving objects (bodies with a free joint): `bind` resolves them, and
     #: `object_poses` reports them in this order.
     objects: ClassVar[tuple[str, ...]] = ()
+    #: The object the held one is fitted to (the camera footprint's "target part"); "" if none.
+    target_body: ClassVar[str] = ""
     #: The key conditions the scripted plan makes true, in the order it intends (ties allowed);
     #: a test holds every task's demos to it. Conditions left out may or may not turn true
     #: (a clean insertion need not touch its target).

@@ -82,6 +82,7 @@ class CoinIntoSafe(Task):
     }
     constructed_states = ("solved", "on_lid", "beside")
     objects = ("coin", "safe", "coin_stand")
+    target_body = "safe"
     key_order = ("grasped", "entered", "through", "inside")
     grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
 

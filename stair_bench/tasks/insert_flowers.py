@@ -73,6 +73,7 @@ class InsertFlowers(Task):
     }
     constructed_states = ("solved", "lying_beside", "in_holder")
     objects = ("flower", "vase", "holder")
+    target_body = "vase"
     key_order = ("grasped", "entered", "inserted")
     grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
 

@@ -74,6 +74,7 @@ class InsertPenCap(Task):
     }
     constructed_states = ("solved", "cap_beside", "cap_lying")
     objects = ("pen", "cap", "pen_cup")
+    target_body = "pen"
     key_order = ("pen_grasped", "cap_grasped", "entered", "capped")
     grasp_keys: ClassVar[dict[str, str]] = {"pen_grasped": "left", "cap_grasped": "right"}
 

@@ -118,6 +118,7 @@ class OpenLock(Task):
     }
     constructed_states = ("solved", "key_in_not_turned", "key_on_lock")
     objects = ("lock", "key", "key_stand")
+    target_body = "lock"
     # `turned` (80 degrees) is left out: the cam frees the shackle, and the episode ends, before it
     key_order = ("lock_held", "key_grasped", "contact", "inserted", "open")
     grasp_keys: ClassVar[dict[str, str]] = {"lock_held": "left", "key_grasped": "right"}

@@ -87,6 +87,7 @@ class StackBowls(Task):
     }
     constructed_states = ("solved", "beside", "inverted")
     objects = ("large_bowl", "small_bowl")
+    target_body = "large_bowl"
     key_order = ("grasped", "placed")
     grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
 

@@ -114,6 +114,7 @@ class StackLego(Task):
     }
     constructed_states = ("solved", "on_studs", "beside")
     objects = ("lego_base", "lego_brick")
+    target_body = "lego_base"
     key_order = ("grasped", "seated")
     grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
 
