@@ -24,6 +24,8 @@ RATE_CLAIMS = [
     ("deliberate > fluent (baseline)", "baseline/deliberate", "baseline/fluent"),
     ("resample > fluent", "resample/fluent", "baseline/fluent"),
     ("deliberate > resample", "baseline/deliberate", "resample/fluent"),
+    # Sec. 4.4: resampling tuned to deliberate's alignment budget still trails it (coverage, not weight)
+    ("deliberate > resample at a matched alignment budget", "baseline/deliberate", "resample_matched/fluent"),
     ("STAIR / fluent > baseline / fluent", "stair/fluent", "baseline/fluent"),
     ("STAIR / deliberate > baseline / deliberate", "stair/deliberate", "baseline/deliberate"),
     ("bc: deliberate > fluent (Table 1)", "bc/deliberate", "bc/fluent"),
