@@ -144,11 +144,11 @@ def cmd_stats(args: argparse.Namespace) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    from stair_bench.harness.train import train
+    from stair_bench.harness.train import train_row
 
     out, data_dir = _folders(args)
-    run = train(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed)
-    print(f"trained {run}")
+    for run in train_row(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed):
+        print(f"trained {run}")
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
@@ -179,19 +179,19 @@ def cmd_eval(args: argparse.Namespace) -> None:
 def cmd_run(args: argparse.Namespace) -> None:
     from stair_bench.harness.data import default_workers
     from stair_bench.harness.evaluate import evaluate, format_table
-    from stair_bench.harness.train import train
+    from stair_bench.harness.probe import format_probe, probe
+    from stair_bench.harness.train import train_row
 
     out, data_dir = _folders(args)
-    run = train(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed)
-    # one rollout per core (each with one torch thread); the trials do not depend on it
-    path = evaluate(run, None, args.device, workers=1 if args.profile.startswith("smoke") else default_workers())
-    print(format_table(json.loads(path.read_text())))
-    print(f"wrote {path}")
-    from stair_bench.harness.probe import format_probe, probe
-
-    # what the row's model does with its inputs (STAIR: its condition), beside its success (report)
-    print(format_probe(probe(run, save=True)))
-    print(f"wrote {run / 'probe.json'}")
+    runs = train_row(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed)
+    for run in runs:  # one per task with a per-task profile
+        # one rollout per core (each with one torch thread); the trials do not depend on it
+        path = evaluate(run, None, args.device, workers=1 if args.profile.startswith("smoke") else default_workers())
+        print(format_table(json.loads(path.read_text())))
+        print(f"wrote {path}")
+        # what the row's model does with its inputs (STAIR: its condition), beside its success (report)
+        print(format_probe(probe(run, save=True)))
+        print(f"wrote {run / 'probe.json'}")
 
 
 def cmd_report(args: argparse.Namespace) -> None:

@@ -144,3 +144,27 @@ def test_state_track_evaluation_does_not_depend_on_workers(tmp_path):
     assert one == two
     model = torch.load(run / "checkpoint.pt", weights_only=False)["model"]
     assert model["encoder.std"].shape == (72,)  # the state normaliser, fitted and saved
+
+
+def test_a_per_task_profile_trains_one_run_per_task_and_the_report_pools_them(tmp_path_factory, monkeypatch):
+    """The state profile's row: one policy per task, each its own run (own tasks, own hash),
+    one cell in the report; the data folder is shared with the mixture profile's."""
+    import dataclasses
+
+    from stair_bench.harness import config
+    from stair_bench.harness.report import report
+
+    base = config.PROFILES["smoke-state"]
+    prof = dataclasses.replace(base, name="smoke-pt", per_task=True, data_folder="smoke-state")
+    monkeypatch.setitem(config.PROFILES, "smoke-pt", prof)
+    out = tmp_path_factory.mktemp("runs-pt")
+    data = tmp_path_factory.getbasetemp() / "state-data"  # shared with the mixture test above
+    argv = ["run", "--policy", "bc", "--profile", "smoke-pt", "--tasks", "stack_bowls", "open_lock"]
+    assert main([*argv, "--out", str(out), "--data-dir", str(data), "--device", "cpu"]) == 0
+    runs = sorted(out.glob("*/results.json"))
+    assert len(runs) == 2
+    tasks = [json.loads((r.parent / "config.json").read_text())["tasks"] for r in runs]
+    assert sorted(tasks) == [["open_lock"], ["stack_bowls"]]
+    assert (data / "smoke-state" / "open_lock" / "fluent.h5").exists() and not (data / "smoke-pt").exists()
+    summary = json.loads((report(out, figures=False).parent / "report.json").read_text())
+    assert summary["smoke-pt"]["bc/fluent"]["overall"]["n"] == 2

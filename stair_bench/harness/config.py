@@ -32,11 +32,18 @@ class Profile:
     pretrain_steps: int = 500  # a policy's pre-training before the main loop (STAIR's small video VAE)
     pretrain_batch: int = 16
     obs_mode: str = "rgb"  # the track: "rgb" (policies see camera images) or "state" (the privileged state)
+    # one policy per task, each trained for `steps`, instead of one policy on the six tasks' mixture
+    per_task: bool = False
+    data_folder: str = ""  # demos under DATA_DIR/<this>/ ("": the profile's name); profiles may share data
     cameras: tuple[str, ...] = CAMERAS  # recorded with the demos (on the state track: video for STAIR's clips)
 
     def __post_init__(self) -> None:
         if self.obs_mode not in ("rgb", "state"):
             raise ConfigError(f"profile {self.name!r}: obs_mode must be 'rgb' or 'state', got {self.obs_mode!r}")
+
+    @property
+    def data_name(self) -> str:
+        return self.data_folder or self.name
 
     @property
     def budget(self) -> Budget:
@@ -70,14 +77,26 @@ PROFILES: dict[str, Profile] = {
         pretrain_steps=300, pretrain_batch=16,
     ),
     # The state track on 2 cores: policies see the privileged state (STAIR's clips stay video,
-    # the primary camera at 32 px); about 45 minutes per row, training plus evaluation. The
-    # peak lr is high for a transformer (2e-3; gradients clipped at 1): on stack_bowls alone,
-    # 2500 steps at 5e-4 left bc at 0/20 and 5000 at 1/20, while 2e-3 gave 19/20 and 20/20
-    # (baseline: 16/20 at 2500 steps, against 11/20 at 5000 steps of 5e-4).
+    # the primary camera at 32 px); about 45 minutes per row, training plus evaluation. One
+    # policy per task (a deviation from the paper's mixture, README): at this width the mixture
+    # of six tasks learned far less than one task on the same steps per task (stack_bowls: 6/50
+    # after 15000 mixed steps, 16/20 after 2500 of its own). The peak lr is high for a
+    # transformer (2e-3; gradients clipped at 1): on stack_bowls alone, 2500 steps at 5e-4 left
+    # bc at 0/20 and 5000 at 1/20, while 2e-3 gave 19/20 and 20/20 (baseline: 16/20 at 2500
+    # steps, against 11/20 at 5000 steps of 5e-4).
     "state": Profile(
-        "state", episodes=50, image_size=32, steps=15000, batch_size=256, lr=2e-3, trials=50, max_steps=None,
+        "state", episodes=50, image_size=32, steps=2500, batch_size=256, lr=2e-3, trials=50, max_steps=None,
         model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8},
+        checkpoint_every=500, pretrain_steps=300, pretrain_batch=16, obs_mode="state", cameras=("primary",),
+        per_task=True,
+    ),
+    # The paper's setting on the state track: one policy on the six tasks' mixture, the same
+    # total steps as `state` (6 x 2500).
+    "state-mixture": Profile(
+        "state-mixture", episodes=50, image_size=32, steps=15000, batch_size=256, lr=2e-3, trials=50,
+        max_steps=None, model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8},
         checkpoint_every=1000, pretrain_steps=300, pretrain_batch=16, obs_mode="state", cameras=("primary",),
+        data_folder="state",
     ),
     # The paper's protocol: 100 demos per task, 15 trials per task; for a GPU.
     "paper": Profile(

@@ -45,7 +45,7 @@ def _files(spec: RunSpec, data_dir: str | Path | None, demos: str | Path | None)
         else:
             path = recorded.get(task)
             if (path is None or not path.exists()) and data_dir is not None:
-                path = output_path(Path(data_dir) / spec.profile.name, task, spec.data)
+                path = output_path(Path(data_dir) / spec.profile.data_name, task, spec.data)
             hint = "pass --data-dir (the `train --data-dir`)"
         if path is None or not path.exists():
             raise ConfigError(f"no {spec.data} demos of {task} at {path or '(not recorded)'}: {hint}")

@@ -408,12 +408,14 @@ def report(
     cells = collect(runs_dir, required=not recovery)
     if data_dir is not None:
         from stair_bench.demos.generate import output_path
+        from stair_bench.harness.config import PROFILES
 
         for key, cell in cells.items():
             profile, name = key.split(":", 1)
             style = name.split("/")[1]
             for task in dict.fromkeys(t["task"] for t in cell["trials"]):
-                path = output_path(Path(data_dir) / profile, task, style)
+                folder = PROFILES[profile].data_name if profile in PROFILES else profile
+                path = output_path(Path(data_dir) / folder, task, style)
                 if path.exists() and not any(Path(f).resolve() == path.resolve() for f in cell["data_files"]):
                     cell["data_files"].add(str(path.resolve()))
     paper = paper_results()

@@ -1,4 +1,5 @@
-"""`stair-bench train`: one multi-task policy on the six tasks' demos of one data condition.
+"""`stair-bench train`: one multi-task policy on the six tasks' demos of one data condition (or,
+with a `per_task` profile, one policy per task: `train_row`).
 
 The run directory holds `config.json` (the resolved run, `harness/run.py`), `log.jsonl` (step,
 loss, samples/s) and `checkpoint.pt` (model, optimiser, sampler and RNG states, step, config),
@@ -33,6 +34,25 @@ def task_names(tasks: list[str] | None = None) -> list[str]:
     return [t.name for t in paper_tasks()] if not tasks else [get_task(t).name for t in tasks]
 
 
+def train_row(
+    policy: str,
+    data: str,
+    tasks: list[str] | None = None,
+    profile: str = "smoke",
+    out: str | Path = "runs",
+    data_dir: str | Path = "data",
+    device: str = "auto",
+    seed: int = 0,
+    progress: bool = True,
+) -> list[Path]:
+    """A row of the study: one run on the tasks' mixture, or, with a `per_task` profile, one
+    run per task (the report pools a row's runs by policy, data and profile)."""
+    names = task_names(tasks)
+    if get_profile(profile).per_task:
+        return [train(policy, data, [t], profile, out, data_dir, device, seed, progress) for t in names]
+    return [train(policy, data, names, profile, out, data_dir, device, seed, progress)]
+
+
 def train(
     policy: str,
     data: str,
@@ -50,7 +70,7 @@ def train(
         raise ConfigError(f"--data must be one of {list(DATA_CONDITIONS)}, got {data!r}")
     preset, prof = load_preset(policy), get_profile(profile)
     names = task_names(tasks)
-    files = ensure_data(names, data, prof, Path(data_dir) / prof.name, progress)
+    files = ensure_data(names, data, prof, Path(data_dir) / prof.data_name, progress)
     spec = RunSpec(preset, data, tuple(names), prof, task_index(), seed, tuple(describe_files(files, prof.episodes)))
     dev = pick_device(device)
     s = setup.build(spec, files, dev)
