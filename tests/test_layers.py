@@ -24,7 +24,7 @@ LAYERS = [
     ("video",),
     ("policy",),
     ("harness",),
-    ("bench", "cli", "__init__"),
+    ("bench", "footprint", "cli", "__init__"),
 ]
 # data/ reads demo files and the platform's camera names; it needs neither tasks nor env, and
 # demos/ (which writes the files) sits above it. Lower layers must not reach up into it.
