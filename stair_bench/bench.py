@@ -127,7 +127,10 @@ def bench_generation(
 
     from stair_bench.data.reader import DemoFile
     from stair_bench.demos.generate import generate
+    from stair_bench.errors import ConfigError
 
+    if episodes < 1 or workers < 1:
+        raise ConfigError(f"--episodes and --workers must be >= 1, got {episodes} and {workers}")
     results: dict[str, object] = {"gen_task": task, "gen_style": style, "gen_episodes": episodes}
     results["rgb_env_step_per_s"] = _rate(_rgb_stepper(task, image_size, "fast"), 2.0)
     for w in sorted({1, workers}):

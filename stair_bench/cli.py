@@ -432,6 +432,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except StairBenchError as e:
         print(f"stair-bench: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        if e.filename is None:  # not about a path the user gave: a real fault, keep its traceback
+            raise
+        what = e.strerror or type(e).__name__
+        print(f"stair-bench: error: {e.filename}: {what}; check the path you gave (--out, a file or folder "
+              "argument): it must be a folder or file this user can create and write", file=sys.stderr)  # fmt: skip
+        return 2
     except KeyboardInterrupt:
         print("stair-bench: interrupted", file=sys.stderr)
         return 130

@@ -54,7 +54,12 @@ def _image_hw(size: int | tuple[int, int]) -> tuple[int, int]:
     h, w = (size, size) if isinstance(size, int) else tuple(size)
     if h < 8 or w < 8:
         raise ConfigError(f"image size must be at least 8x8 pixels, got {h}x{w}")
+    if w > MAX_IMAGE_W or h > MAX_IMAGE_H:  # the offscreen framebuffer (robot.add_stage) bounds it
+        raise ConfigError(f"image size must be at most {MAX_IMAGE_W}x{MAX_IMAGE_H} pixels, got {h}x{w}")
     return int(h), int(w)
+
+
+MAX_IMAGE_W, MAX_IMAGE_H = 1280, 720
 
 
 def has_display() -> bool:

@@ -261,3 +261,68 @@ def _unknown_task(_: int) -> None:
     from stair_bench.errors import UnknownNameError
 
     raise UnknownNameError("task", "nope", ["stack_bowls"])
+
+
+# --- a mistake is one line ---------------------------------------------------------------------
+@pytest.fixture
+def afile(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    return f
+
+
+GEN = ["generate", "--task", TASK, "--style", "fluent", "--episodes", "1", "--no-images"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (lambda t, f: [*GEN, "--out", str(f)], "Not a directory"),  # --out is a file
+        (lambda t, f: [*GEN, "--out", "/proc/stairbench-test"], "No such file or directory"),
+        (lambda t, f: [*GEN, "--seed", "-1", "--out", str(t)], "--seed must be >= 0"),
+        (lambda t, f: [*GEN, "--seed", "99999999999999999999", "--out", str(t)], "--seed must be >= 0"),
+        (lambda t, f: [*GEN[:-1], "--image-size", "100000", "--out", str(t)], "image size must be at most"),
+        (lambda t, f: ["train", "--policy", "bc", "--profile", "smoke-state", "--device", "tpu", "--out", str(t)],
+         "--device must be auto, cpu, cuda or cuda:N"),
+        (lambda t, f: ["report", str(f)], "not a folder of runs"),
+        (lambda t, f: ["bench", "--generation", "--episodes", "0"], "--episodes and --workers must be >= 1"),
+    ],
+)  # fmt: skip
+def test_a_mistake_is_one_line_naming_it(argv, message, tmp_path, afile, capsys):
+    assert main(argv(tmp_path / "out", afile)) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and err.count("\n") == 1, err
+    assert not (tmp_path / "out" / TASK / "fluent.h5.parts").exists()  # nothing half-begun
+
+
+def test_cuda_without_cuda_is_refused_before_any_data_is_made(tmp_path, capsys, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    argv = ["train", "--policy", "bc", "--profile", "smoke-state", "--tasks", TASK, "--device", "cuda"]
+    assert main([*argv, "--out", str(tmp_path)]) == 2
+    assert "no CUDA" in capsys.readouterr().err and not (tmp_path / "data").exists()
+
+
+def test_report_on_a_missing_or_broken_folder_writes_nothing(tmp_path, capsys):
+    assert main(["report", str(tmp_path / "nothere")]) == 2
+    assert not (tmp_path / "nothere").exists()
+    run = tmp_path / "runs" / "r"
+    run.mkdir(parents=True)
+    for content in (b'{"profile": "p", "policy": "a", "data": "b", "trials": 5}', b'{"trials": "\xff\xfe"}'):
+        (run / "results.json").write_bytes(content)
+        assert main(["report", str(tmp_path / "runs")]) == 2
+        err = capsys.readouterr().err
+        assert "not a stair-bench results file" in err and "Traceback" not in err
+        assert not (tmp_path / "runs" / "report").exists()
+
+
+def test_probe_frames_and_a_missing_vae_path_are_one_line(tmp_path, capsys):
+    from stair_bench.errors import ConfigError
+    from stair_bench.harness.probe import probe
+    from stair_bench.policy.stair import StairConfig
+
+    with pytest.raises(ConfigError, match="--frames must be >= 1"):
+        probe(tmp_path, frames=0)
+    with pytest.raises(ConfigError, match="not a folder with a diffusers VAE"):
+        StairConfig(vae_path=str(tmp_path / "nonexistent"))

@@ -28,6 +28,7 @@ from stair_bench.robot import CAMERAS
 from stair_bench.workers import cap_workers, results
 
 SEED_STRIDE = 1_000_000
+MAX_GENERATOR_SEED = 100_000_000  # generator seeds stay below 10^8, disjoint from evaluation's 10^9 + k
 MAX_ATTEMPTS = 4
 MAX_FAILED_SLOTS = 5  # slots in a row whose every seed failed: the demonstrator is broken here, stop
 
@@ -120,13 +121,22 @@ def generate(
 ) -> Path:
     """Write (or complete) `out/<task>/<style>.h5` with `episodes` successful demos."""
 
+    from stair_bench.env import _image_hw
+    from stair_bench.errors import ConfigError
+
     path = output_path(out, task, style)
     cameras = tuple(cameras)
     unknown = [c for c in cameras if c not in CAMERAS]
     if unknown or not cameras:
-        from stair_bench.errors import ConfigError
-
         raise ConfigError(f"cameras must be some of {list(CAMERAS)}, got {list(cameras)}")
+    last = episode_seed(seed, episodes - 1, MAX_ATTEMPTS - 1) if episodes > 0 else seed
+    if seed < 0 or last >= MAX_GENERATOR_SEED:
+        raise ConfigError(
+            f"--seed must be >= 0 and keep every try below {MAX_GENERATOR_SEED:,} (the evaluation seeds start at "
+            f"10^9; slot i's tries use seed + i + k x {SEED_STRIDE:,}), got {seed} with {episodes} episodes"
+        )
+    if images:
+        _image_hw(image_size)  # a size the renderer can make, checked before anything runs
     header = generator_header(task, style, seed, images, image_size, cameras)
     with exclusive(path, "stair-bench generate"):
         writer = DemoWriter(path, header, extra={"versions": versions()})

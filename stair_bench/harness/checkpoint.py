@@ -16,8 +16,13 @@ from stair_bench.policy.base import Policy
 
 
 def pick_device(device: str) -> torch.device:
+    """`auto`, `cpu`, `cuda` or `cuda:N`; a one-line error for anything else or for CUDA without it."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device != "cpu" and not (device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())):
+        raise ConfigError(f"--device must be auto, cpu, cuda or cuda:N, got {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: this torch build has no CUDA device to use; pass --device cpu (or auto)")
     return torch.device(device)
 
 

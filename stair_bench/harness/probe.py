@@ -91,6 +91,8 @@ def probe(
     from stair_bench.harness.checkpoint import checkpoint_file, load_run
     from stair_bench.paths import atomic_write
 
+    if frames < 1:
+        raise ConfigError(f"--frames must be >= 1, got {frames}")
     model, spec, step, dev = load_run(run, "cpu")
     files = _files(spec, data_dir, demos)
     out: dict[str, Any] = {

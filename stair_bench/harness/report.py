@@ -54,8 +54,11 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
             res = json.loads(path.read_text())
             key = f"{res['profile']}:{res['policy']}/{res['data']}"
             trials = res["trials"]
-        except (json.JSONDecodeError, KeyError, TypeError) as e:
-            raise ConfigError(f"{path}: not a stair-bench results file ({e}); rerun `stair-bench eval`") from None
+            if not isinstance(trials, list) or not all(isinstance(t, dict) and "success" in t for t in trials):
+                raise TypeError("its trials are not a list of trial records")
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
+            reason = "not UTF-8 text" if isinstance(e, UnicodeDecodeError) else str(e)
+            raise ConfigError(f"{path}: not a stair-bench results file ({reason}); rerun `stair-bench eval`") from None
         cell = cells.setdefault(
             key, {"trials": [], "runs": [], "data_files": set(), "train_steps": set(), "compute": []}
         )
@@ -403,9 +406,11 @@ def report(
 
     runs_dir = Path(runs_dir)
     out = Path(out) if out else runs_dir / "report"
-    out.mkdir(parents=True, exist_ok=True)
+    if not runs_dir.is_dir():
+        raise ConfigError(f"{runs_dir}: not a folder of runs; pass the --out of `stair-bench run` (e.g. runs)")
     recovery = collect(runs_dir, "results_recovery.json", required=False)
     cells = collect(runs_dir, required=not recovery)
+    out.mkdir(parents=True, exist_ok=True)  # only once there is something to report
     if data_dir is not None:
         from stair_bench.demos.generate import output_path
         from stair_bench.harness.config import PROFILES

@@ -70,9 +70,11 @@ def train(
         raise ConfigError(f"--data must be one of {list(DATA_CONDITIONS)}, got {data!r}")
     preset, prof = load_preset(policy), get_profile(profile)
     names = task_names(tasks)
+    dev = pick_device(device)  # before any data is generated
+    if not 0 <= seed < 2**32:
+        raise ConfigError(f"--seed must be in [0, 2^32), got {seed}")
     files = ensure_data(names, data, prof, Path(data_dir) / prof.data_name, progress)
     spec = RunSpec(preset, data, tuple(names), prof, task_index(), seed, tuple(describe_files(files, prof.episodes)))
-    dev = pick_device(device)
     s = setup.build(spec, files, dev)
     model, batches = s.model, s.batches
     spec = dataclasses.replace(spec, encoder=model.describe())

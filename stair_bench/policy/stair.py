@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -67,6 +68,11 @@ class StairConfig(PolicyConfig):
             raise ConfigError("[stair] clip_offsets must name at least one frame")
         if self.clip_source not in ("video", "state"):
             raise ConfigError(f"[stair] clip_source must be 'video' or 'state', got {self.clip_source!r}")
+        if self.vae_path and not (Path(self.vae_path) / "config.json").is_file():
+            raise ConfigError(
+                f"[stair] vae_path {self.vae_path!r} is not a folder with a diffusers VAE (no config.json there): "
+                "give a local Wan 2.1 VAE folder (diffusers format), or leave it empty to pre-train a small one"
+            )
 
 
 def small_wan_vae(z_dim: int = 8, base_dim: int = 16):
