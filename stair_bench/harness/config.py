@@ -83,10 +83,15 @@ PROFILES: dict[str, Profile] = {
     # after 15000 mixed steps, 16/20 after 2500 of its own). The peak lr is high for a
     # transformer (2e-3; gradients clipped at 1): on stack_bowls alone, 2500 steps at 5e-4 left
     # bc at 0/20 and 5000 at 1/20, while 2e-3 gave 19/20 and 20/20 (baseline: 16/20 at 2500
-    # steps, against 11/20 at 5000 steps of 5e-4).
+    # steps, against 11/20 at 5000 steps of 5e-4). Chunks are absolute joint targets here
+    # (`relative_actions` off; the cpu profile keeps offsets): offsets from q_t carry no pull
+    # back to the demos' path, and a closed-loop drift of the wrist compounded until the arm
+    # reached past the brick on stack_lego (0/50 relative, 2/20 absolute; stack_bowls 35/50 and
+    # 20/20, insert_pen_cap 3/50 and 3/20; README "Actions").
     "state": Profile(
         "state", episodes=50, image_size=32, steps=2500, batch_size=256, lr=2e-3, trials=50, max_steps=None,
-        model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8},
+        model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8,
+               "relative_actions": False},
         checkpoint_every=500, pretrain_steps=300, pretrain_batch=16, obs_mode="state", cameras=("primary",),
         per_task=True,
     ),
@@ -94,7 +99,8 @@ PROFILES: dict[str, Profile] = {
     # total steps as `state` (6 x 2500).
     "state-mixture": Profile(
         "state-mixture", episodes=50, image_size=32, steps=15000, batch_size=256, lr=2e-3, trials=50,
-        max_steps=None, model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8},
+        max_steps=None, model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8,
+                               "relative_actions": False},
         checkpoint_every=1000, pretrain_steps=300, pretrain_batch=16, obs_mode="state", cameras=("primary",),
         data_folder="state",
     ),
