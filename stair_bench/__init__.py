@@ -26,7 +26,7 @@ def _register_envs() -> None:
         if cls.env_id() not in gymnasium.registry:
             gymnasium.register(
                 id=cls.env_id(),
-                entry_point="stair_bench.env:StairBenchEnv",
+                entry_point="stair_bench.env:make_gym_env",
                 kwargs={"task": cls.name},
                 max_episode_steps=cls.max_episode_steps,
             )

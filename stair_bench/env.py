@@ -66,6 +66,14 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+def make_gym_env(**kwargs: Any) -> StairBenchEnv:
+    """`gymnasium.make`'s entry point for StairBench/<Task>-v0. A function, not the class: given
+    a class whose metadata lacks "human" (no display here), gymnasium wraps the env in its
+    HumanRendering window instead, which fails only at reset asking for pygame; through this
+    function `render_mode="human"` reaches the env, which says there is no display."""
+    return StairBenchEnv(**kwargs)
+
+
 def state_layout(task: type[Task]) -> tuple[str, ...]:
     """The slots of a task's `state` observation, in order (each STATE_SLOT numbers)."""
     return ("left_tcp", "right_tcp", *task.objects, "target", *(("scalars",) if task.scalar_names else ()))

@@ -3,8 +3,9 @@
 From MuJoCo's segmentation rendering (each pixel: the geom it shows, or nothing), per task and
 seed, at two states:
 
-- reset: for every camera, the share of pixels that show something (table, robot or objects)
-  rather than the empty background, and each task object's pixel count;
+- reset: for every camera, the share of pixels that show the table or a task object (not the
+  robot, the floor or the walls: what a policy has to look at), and each task object's pixel
+  count;
 - alignment: the scripted fluent plan's hand-over (`demos/handover.py`: the held object on the
   approach axis just short of the target), where the acting arm's wrist camera should show
   both the held object and the part it is fitted to (`Task.target_body`).
@@ -36,7 +37,10 @@ def _object_pixels(env, seg: np.ndarray) -> dict[str, int]:
 
 def _view(env, camera: str) -> dict[str, Any]:
     seg = env.render_camera(camera, segmentation=True)
-    return {"filled": float((seg[..., 0] >= 0).mean()), "pixels": _object_pixels(env, seg)}
+    pixels = _object_pixels(env, seg)
+    table = env.model.geom("table").id
+    on_table = int(((seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM) & (seg[..., 0] == table)).sum())
+    return {"filled": (on_table + sum(pixels.values())) / seg[..., 0].size, "pixels": pixels}
 
 
 def footprint(task: str, seeds: Sequence[int], image_size: int = 64) -> list[dict[str, Any]]:
@@ -90,7 +94,7 @@ def summarize(task: str, rows: list[dict[str, Any]]) -> dict[str, Any]:
 def format_footprints(summaries: list[dict[str, Any]], image_size: int) -> str:
     lines = [
         f"camera footprints at {image_size}x{image_size} (minimum over seeds; alignment: the acting arm's wrist view)",
-        f"{'task':16s} {'seeds':>5s} {'wrist filled L/R':>17s} {'held px min/med':>16s} {'target px min/med':>18s}"
+        f"{'task':16s} {'seeds':>5s} {'wrist table+obj L/R':>19s} {'held px min/med':>16s} {'target px min/med':>18s}"
         "  primary px at reset (min)",
     ]
     for s in summaries:
@@ -98,5 +102,5 @@ def format_footprints(summaries: list[dict[str, Any]], image_size: int) -> str:
         held = f"{s['alignment_held_px_min']}/{s['alignment_held_px_median']:.0f}"
         target = f"{s['alignment_target_px_min']}/{s['alignment_target_px_median']:.0f}"
         primary = ", ".join(f"{o} {v}" for o, v in s["reset_primary_px_min"].items())
-        lines.append(f"{s['task']:16s} {s['seeds']:5d} {filled:>17s} {held:>16s} {target:>18s}  {primary}")
+        lines.append(f"{s['task']:16s} {s['seeds']:5d} {filled:>19s} {held:>16s} {target:>18s}  {primary}")
     return "\n".join(lines)

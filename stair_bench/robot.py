@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import sys
 from typing import Literal
 
@@ -63,6 +65,7 @@ class Platform:
     gripper_force_limit: float
     finger_damping: float
     arm_kp_scale: float
+    scene: dict  # platform.toml [scene]: the floor and walls (visual only)
 
 
 @functools.lru_cache(maxsize=1)
@@ -104,6 +107,7 @@ def load_platform() -> Platform:
         gripper_force_limit=cfg["gripper"]["force_limit_n"],
         finger_damping=cfg["gripper"]["finger_damping_n_s_per_m"],
         arm_kp_scale=cfg["arm_servo"]["kp_scale"],
+        scene=dict(cfg["scene"]),
     )
 
 
@@ -120,6 +124,20 @@ def load_piper_spec() -> mujoco.MjSpec:
             "(an offline copy of MuJoCo Menagerie), or connect to the internet so "
             "mujoco-menagerie can download it."
         ) from None
+
+
+def camera_rig_id(cameras: tuple[str, ...]) -> str:
+    """A short hash of everything that shapes these cameras' images besides the simulated state:
+    their poses and fields of view, the table's look and the room (platform.toml). Demo files
+    record it, so that images from another rig are never mixed into a dataset or a run."""
+    platform = load_platform()
+    specs = {c.name: dataclasses.asdict(c) for c in platform.cameras if c.name in cameras}
+    unknown = sorted(set(cameras) - specs.keys())
+    if unknown:
+        raise ConfigError(f"unknown cameras {unknown}; the platform has {[c.name for c in platform.cameras]}")
+    look = {"cameras": [specs[c] for c in cameras], "table": [platform.table_size, platform.table_rgba],
+            "scene": platform.scene}  # fmt: skip
+    return hashlib.sha256(json.dumps(look, sort_keys=True).encode()).hexdigest()[:12]
 
 
 @functools.lru_cache(maxsize=1)
@@ -232,7 +250,46 @@ def add_stage(spec: mujoco.MjSpec, platform: Platform) -> None:
         rgba=list(platform.table_rgba),
         friction=[0.8, 0.005, 0.0001],
     )
+    _add_room(spec, platform)
     _add_camera(world, next(c for c in platform.cameras if c.parent == "world"))
+
+
+# A plane is drawn as a grid of quads at this spacing [m]: 5 cm put 25,600 quads in each of the
+# room's planes and halved llvmpipe's frame rate; 1 m draws 64.
+PLANE_GRID_M = 1.0
+
+
+def _checker(spec: mujoco.MjSpec, name: str, rgb: list, size: float) -> str:
+    """A checkered material with squares of `size` [m] on whatever it covers."""
+    spec.add_texture(
+        name=name, type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        rgb1=rgb[0], rgb2=rgb[1], width=64, height=64,
+    )  # fmt: skip
+    # texuniform: texrepeat counts repetitions per metre; a checker texture holds 2 x 2 squares
+    mat = spec.add_material(name=name, texrepeat=[1 / (2 * size)] * 2, texuniform=True)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = name
+    return name
+
+
+def _add_room(spec: mujoco.MjSpec, platform: Platform) -> None:
+    """Floor and walls (platform.toml [scene]): visual geoms only, so the physics is the same
+    with or without them; they exist so that no camera view is mostly black."""
+    room = platform.scene
+    world, floor_z = spec.worldbody, -platform.table_size[2]
+    visual = {"contype": 0, "conaffinity": 0, "group": 1}
+    half = (4.0, 4.0)
+    world.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[*half, PLANE_GRID_M], pos=[0.4, 0.0, floor_z],
+        material=_checker(spec, "floor", room["floor_rgb"], room["floor_checker_m"]), **visual,
+    )  # fmt: skip
+    h = room["wall_height_m"] / 2
+    wall = _checker(spec, "wall", room["wall_rgb"], room["wall_checker_m"])
+    for name, x, normal in (("back_wall", room["back_wall_x_m"], 1.0), ("far_wall", room["far_wall_x_m"], -1.0)):
+        # A plane faces its local +z: turn it to face the workspace (normal along +-x).
+        world.add_geom(
+            name=name, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[h, half[1], PLANE_GRID_M], pos=[x, 0.0, floor_z + h],
+            zaxis=[normal, 0.0, 0.0], material=wall, **visual,
+        )  # fmt: skip
 
 
 class DualArm:

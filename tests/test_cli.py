@@ -114,3 +114,19 @@ def test_video_unknown_state_names_the_valid_ones(tmp_path):
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "no state 'opened'" in out.stderr and "key_in_not_turned" in out.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+def test_gym_make_human_without_display_says_so(monkeypatch):
+    """gymnasium would wrap a class lacking "human" in its pygame window; the entry point lets
+    the env itself refuse in one line."""
+    import gymnasium
+
+    from stair_bench.errors import DisplayError
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(DisplayError, match="no display"):
+        gymnasium.make("StairBench/StackBowls-v0", render_mode="human")
+    env = gymnasium.make("StairBench/StackBowls-v0", obs_mode="state")
+    assert env.unwrapped.task.name == "stack_bowls"
+    env.close()

@@ -69,10 +69,18 @@ def check_header(f: h5py.File, path: Path, header: dict[str, Any], fix: str | No
         want = want if isinstance(want, str) else json.loads(json.dumps(want))  # as the file holds it
         found = header_mismatch(have[key], want, key)
         if found:
+            why = next((h for k, h in HEADER_HINTS.items() if found.startswith(k)), "")
             raise DatasetError(
-                f"{path} was generated with {found}; "
+                f"{path} was generated with {found}{why}; "
                 + (fix or "use another --out folder or delete the file to start over")
             )
+
+
+#: What a difference in a header setting means, for the error that names it.
+HEADER_HINTS = {
+    "config.camera_rig": " (its images come from another camera rig: the cameras or the room in"
+    " assets/platform.toml changed since, or the file predates the record)",
+}
 
 
 class DemoFile:

@@ -24,7 +24,7 @@ from stair_bench.demos.demonstrator import Demo, record
 from stair_bench.demos.styles import get_style
 from stair_bench.errors import StairBenchError
 from stair_bench.locks import exclusive
-from stair_bench.robot import CAMERAS
+from stair_bench.robot import CAMERAS, camera_rig_id
 from stair_bench.workers import cap_workers, results
 
 SEED_STRIDE = 1_000_000
@@ -89,7 +89,8 @@ def generator_header(
 ) -> dict:
     """The attributes a demo file records of the generator that wrote it: a file is resumed,
     or reused for training, only where they match. `cameras` is recorded only where it is not
-    all of them (files of every camera keep the header they always had)."""
+    all of them (files of every camera keep the header they always had); `camera_rig` where
+    images are recorded (`robot.camera_rig_id`)."""
     header = {
         "task": task,
         "style": style,
@@ -104,6 +105,8 @@ def generator_header(
     }
     if images and tuple(cameras) != CAMERAS:
         header["config"]["cameras"] = list(cameras)
+    if images:  # where the images came from: files of another camera rig are other data
+        header["config"]["camera_rig"] = camera_rig_id(tuple(cameras))
     return header
 
 

@@ -1,0 +1,114 @@
+"""The camera rig (assets/platform.toml): what the policy cameras show at policy resolution,
+the room that keeps the views from being black, and the rig's record in demo files.
+
+The footprint targets (`stair-bench bench --cameras` measures them over 20 seeds): at 64x64,
+at the scripted plan's hand-over, the held object and the part it is fitted to each cover >= 40
+px of the acting arm's wrist view; at reset every task object covers >= 6 px of the primary
+view. Two hand-over parts fall short by geometry, and a strict xfail keeps that on record:
+the coin is pinched by its faces, so a camera above the fingers sees it edge-on (~25 px), and
+the pen is held coaxially by the other gripper, behind the cap. Small objects (the 25 mm coin,
+the cap, the key and their stands) cover 2-5 px of a 64 px primary view that frames all six
+tasks' workspace; at the paper profile's 128 px each covers >= 6 px.
+"""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import mujoco
+import numpy as np
+import pytest
+
+from stair_bench import robot
+from stair_bench.data.reader import check_header
+from stair_bench.data.schema import DatasetError
+from stair_bench.demos.generate import generator_header
+from stair_bench.footprint import footprint
+from stair_bench.tasks.registry import paper_tasks
+
+PAPER_TASKS = [t.name for t in paper_tasks()]
+SHORT = {("coin_into_safe", "held"), ("insert_pen_cap", "target")}  # see the module docstring
+
+
+@pytest.fixture(scope="module")
+def rows() -> dict[str, dict]:
+    return {task: footprint(task, [3], image_size=64)[0] for task in PAPER_TASKS}
+
+
+@pytest.mark.parametrize("part", ["held", "target"])
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_acting_wrist_sees_the_held_object_and_its_target_at_the_hand_over(rows, task, part, request):
+    if (task, part) in SHORT:
+        request.applymarker(pytest.mark.xfail(strict=True, reason="occluded by geometry (module docstring)"))
+    row = rows[task]
+    assert "alignment" in row, f"{task}: no hand-over"
+    assert row["alignment"][part] >= 40, (task, part, row["alignment"])
+
+
+def test_primary_view_shows_every_task_object_at_reset(rows):
+    for task, row in rows.items():
+        pixels = row["reset"]["primary"]["pixels"]
+        assert min(pixels.values()) >= 1, (task, pixels)  # every object in the frame at 64 px
+
+
+@pytest.mark.parametrize("task", ["coin_into_safe", "open_lock"])
+def test_small_objects_reach_six_pixels_at_the_paper_resolution(task):
+    (row,) = footprint(task, [3], image_size=128)
+    pixels = row["reset"]["primary"]["pixels"]
+    assert min(pixels.values()) >= 6, pixels
+
+
+def test_no_camera_looks_into_the_void_and_the_room_is_visual_only():
+    """The floor and walls fill what lies beyond the table (no background pixel in any view at
+    reset), and take part in no contact: the physics is the room-less model's."""
+    from stair_bench.env import StairBenchEnv
+
+    env = StairBenchEnv("stack_bowls", obs_mode="rgb", image_size=32)
+    env.reset(seed=0)
+    for cam in robot.CAMERAS:
+        seg = env.render_camera(cam, segmentation=True)
+        assert (seg[..., 0] >= 0).all(), f"{cam}: {(seg[..., 0] < 0).mean():.0%} background"
+    for name in ("floor", "back_wall", "far_wall"):
+        g = env.model.geom(name)
+        assert g.contype == 0 and g.conaffinity == 0, name
+    env.close()
+
+
+def test_camera_rig_id_follows_the_rig(monkeypatch):
+    base = robot.camera_rig_id(robot.CAMERAS)
+    assert robot.camera_rig_id(robot.CAMERAS) == base
+    assert robot.camera_rig_id(("primary",)) != base
+    platform = robot.load_platform()
+    moved = [
+        c if c.name != "primary" else robot.CameraSpec(c.name, c.parent, (0.9, *c.pos[1:]), c.lookat, c.up, c.fovy_deg)
+        for c in platform.cameras
+    ]
+    monkeypatch.setattr(robot, "load_platform", lambda: robot.dataclasses.replace(platform, cameras=tuple(moved)))
+    assert robot.camera_rig_id(robot.CAMERAS) != base
+    with pytest.raises(robot.ConfigError, match="unknown cameras"):
+        robot.camera_rig_id(("top",))
+
+
+def test_a_file_from_another_camera_rig_is_refused_with_the_reason(tmp_path):
+    header = generator_header("stack_bowls", "fluent", image_size=32)
+    old = {**header, "config": {k: v for k, v in header["config"].items() if k != "camera_rig"}}
+    path = tmp_path / "fluent.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in old.items()})
+    with h5py.File(path, "r") as f, pytest.raises(DatasetError, match=r"another camera rig.*platform\.toml"):
+        check_header(f, path, header)
+    assert generator_header("stack_bowls", "fluent", images=False)["config"].get("camera_rig") is None
+
+
+def test_segmentation_ids_are_geoms_of_this_model():
+    """The footprint counts rest on MuJoCo's segmentation: (id, type) per pixel."""
+    from stair_bench.env import StairBenchEnv
+
+    env = StairBenchEnv("stack_lego", obs_mode="rgb", image_size=32)
+    env.reset(seed=0)
+    seg = env.render_camera("primary", segmentation=True)
+    geoms = seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM
+    assert geoms.any() and (seg[..., 0][geoms] < env.model.ngeom).all()
+    assert np.isin(env.model.geom("table").id, seg[..., 0][geoms])
+    env.close()
