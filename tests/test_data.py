@@ -137,6 +137,49 @@ def test_a_truncated_file_is_rejected(tmp_path, state_file):
         DemoFile(path)
 
 
+def _flip_byte(path, offset: int) -> None:
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        byte = f.read(1)
+        f.seek(offset)
+        f.write(bytes([byte[0] ^ 0x10]))
+
+
+def test_bit_rot_in_an_array_fails_its_checksum(tmp_path, state_file):
+    """A flipped bit that leaves a finite float (here in the actions) is caught by the CRC the
+    writer recorded, in one line naming the demo and the array, before training sees it."""
+    path = tmp_path / "rot.h5"
+    path.write_bytes(state_file.read_bytes())
+    with h5py.File(path, "r") as f:
+        ds = f["data/demo_1/actions"]
+        offset = ds.id.get_offset() + 4 * 7 + 2  # a middle byte of one float32
+        assert not ds.chunks  # contiguous: the offset is the array's own bytes
+    _flip_byte(path, offset)
+    with DemoFile(path) as f:
+        f.demo(0)  # the other demo is whole
+        with pytest.raises(DatasetError, match=r"demo_1/actions does not match its checksum"):
+            f.demo(1)
+    with pytest.raises(DatasetError, match="checksum"):
+        DemoDataset(path, cameras=[])
+
+
+def test_bit_rot_in_an_image_chunk_is_an_error(tmp_path, image_file):
+    from stair_bench.data.dataset import read_frame
+
+    path = tmp_path / "rot_img.h5"
+    path.write_bytes(image_file.read_bytes())
+    with h5py.File(path, "r") as f:
+        info = f["data/demo_0/obs/primary"].id.get_chunk_info(2)
+    _flip_byte(path, info.byte_offset + info.size // 2)
+    with h5py.File(path, "r") as f:
+        ds = f["data/demo_0/obs/primary"]
+        read_frame(ds, 1)  # another frame's chunk is whole
+        with pytest.raises(DatasetError, match="frame 2 is damaged"):
+            read_frame(ds, 2)
+    with DemoFile(path) as f, pytest.raises(DatasetError, match="damaged"):
+        f.demo(0)
+
+
 def test_foreign_and_other_schema_files_are_rejected(tmp_path):
     foreign = tmp_path / "foreign.h5"
     with h5py.File(foreign, "w") as f:

@@ -225,6 +225,7 @@ def test_eval_of_a_run_that_is_training_is_refused(smoke_run, capsys):
 def test_other_data_with_the_same_header_is_another_run(tmp_path, smoke_run):
     import h5py
 
+    from stair_bench.data.reader import array_checksums
     from stair_bench.harness.train import train
 
     data = tmp_path / "data" / "smoke" / TASK
@@ -233,8 +234,9 @@ def test_other_data_with_the_same_header_is_another_run(tmp_path, smoke_run):
     shutil.copy(src, data / "fluent.h5")
     same = train("baseline", "fluent", [TASK], "smoke", smoke_run.parent, tmp_path / "data", "cpu", progress=False)
     assert same == smoke_run  # the same data in another folder: the same run
-    with h5py.File(data / "fluent.h5", "r+") as f:
-        f["data/demo_0/actions"][0] += 0.01  # the same generator header, other content
+    with h5py.File(data / "fluent.h5", "r+") as f:  # the same generator header, other (whole) content
+        f["data/demo_0/actions"][0] += 0.01
+        f["data/demo_0"].attrs["checksums"] = json.dumps(array_checksums(f["data/demo_0"]))
     other = train("baseline", "fluent", [TASK], "smoke", smoke_run.parent, tmp_path / "data", "cpu", progress=False)
     assert other != smoke_run
 

@@ -25,6 +25,7 @@ import torch
 
 from stair_bench.data.reader import DemoFile
 from stair_bench.data.resample import ResampleConfig, critical_window
+from stair_bench.data.schema import DatasetError
 from stair_bench.errors import ConfigError
 from stair_bench.geometry import POSE_SLOT
 
@@ -145,5 +146,10 @@ def read_frame(ds, t: int) -> np.ndarray:
     selection machinery, which dominates at this size."""
     if ds.compression == "gzip" and not ds.shuffle and ds.chunks == (1, *ds.shape[1:]):
         _, raw = ds.id.read_direct_chunk((t, 0, 0, 0))
-        return np.frombuffer(zlib.decompress(raw), dtype=ds.dtype).reshape(ds.shape[1:])
+        try:  # zlib checks the chunk's Adler-32: bit rot in an image is an error, not noise
+            return np.frombuffer(zlib.decompress(raw), dtype=ds.dtype).reshape(ds.shape[1:])
+        except (zlib.error, ValueError) as e:
+            raise DatasetError(
+                f"{ds.file.filename}: {ds.name} frame {t} is damaged ({e}); regenerate it with `stair-bench generate`"
+            ) from None
     return ds[t]

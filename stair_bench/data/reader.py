@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +84,24 @@ HEADER_HINTS = {
 }
 
 
+def is_image(ds: h5py.Dataset) -> bool:
+    return ds.ndim == 4 and ds.name.split("/")[-2] == "obs"
+
+
+def array_checksums(group: h5py.Group, arrays: dict[str, np.ndarray] | None = None) -> dict[str, int]:
+    """CRC-32 of each non-image array of a demo group (its C-order bytes), from `arrays` where
+    given (already read) or from the file."""
+    out: dict[str, int] = {}
+
+    def visit(key: str, ds) -> None:
+        if isinstance(ds, h5py.Dataset) and not is_image(ds):
+            value = arrays[key] if arrays is not None and key in arrays else ds[()]
+            out[key] = zlib.crc32(np.ascontiguousarray(value).tobytes())
+
+    group.visititems(visit)
+    return out
+
+
 class DemoFile:
     """A demo file: `len`, `demo(i)` (a dict of numpy arrays), `info(i)` (its attributes)."""
 
@@ -132,7 +151,7 @@ class DemoFile:
 
     def info(self, i: int) -> dict[str, Any]:
         g = self.groups[i]
-        out = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
+        out = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items() if k != "checksums"}
         out["key_names"] = json.loads(out.get("key_names", "[]"))
         return out
 
@@ -140,10 +159,35 @@ class DemoFile:
         """All per-frame arrays of demo i ("obs/primary", "actions", "phase", ...)."""
         g = self.groups[i]
         out: dict[str, np.ndarray] = {}
-        g.visititems(lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset) else None)
-        if not images:
-            out = {k: v for k, v in out.items() if not (k.startswith("obs/") and v.ndim == 4)}
+
+        def read(key: str, ds) -> None:
+            if isinstance(ds, h5py.Dataset) and (images or not is_image(ds)):
+                out[key] = self._read(i, key, ds)
+
+        g.visititems(read)
+        self._verify(i, out)
         return out
 
+    def _verify(self, i: int, arrays: dict[str, np.ndarray]) -> None:
+        """Arrays against the checksums the writer recorded (files from before them: none)."""
+        recorded = self.groups[i].attrs.get("checksums")
+        if recorded is None:
+            return
+        want = json.loads(recorded)
+        have = array_checksums(self.groups[i], arrays)
+        bad = sorted(k for k in want if have.get(k) != want[k])
+        if bad:
+            raise DatasetError(
+                f"{self.path}: {self.names[i]}/{bad[0]} does not match its checksum (the file is damaged: "
+                "bit rot or a partial copy); regenerate it with `stair-bench generate`"
+            )
+
     def array(self, i: int, key: str) -> np.ndarray:
-        return self.groups[i][key][()]
+        return self._read(i, key, self.groups[i][key])
+
+    def _read(self, i: int, key: str, ds: h5py.Dataset) -> np.ndarray:
+        try:
+            return ds[()]
+        except OSError as e:  # a gzip chunk that no longer inflates: HDF5's filter fails
+            where = f"{self.path}: {self.names[i]}/{key}"
+            raise DatasetError(f"{where} cannot be read ({e}); the file is damaged") from None

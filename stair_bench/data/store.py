@@ -4,7 +4,9 @@ Layout of `DIR/<task>/<style>.h5` (schema `SCHEMA`):
 
     attrs: schema, task, style, config (JSON), versions (JSON), attempts, failed_seeds, episodes
     data/demo_<i>/
-        attrs: task, style, seed, attempt, success, offset, num_samples, key_names
+        attrs: task, style, seed, attempt, success, offset, num_samples, key_names,
+               checksums (JSON: CRC-32 of every array but the images, whose gzip chunks carry
+               zlib's own Adler-32; both are checked on read, so bit rot is an error)
         obs/<camera>          (T, S, S, 3) uint8, one compressed chunk per frame
         obs/qpos              (T, 14) float32   obs/gripper_width (T, 2) float32
         actions               (T, 14) float32   the env's joint targets
@@ -39,7 +41,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from stair_bench.data.reader import check_header, open_demo_file
+from stair_bench.data.reader import array_checksums, check_header, open_demo_file
 from stair_bench.data.schema import DEMO_ATTRS, SCHEMA, DatasetError
 
 __all__ = ["SCHEMA", "DatasetError", "DemoWriter", "parts_dir"]
@@ -89,6 +91,7 @@ def write_demo_group(group: h5py.Group, demo) -> None:
         else:
             group.create_dataset(key, data=value)
     group.create_dataset("final_state", data=demo.final_state)
+    group.attrs["checksums"] = json.dumps(array_checksums(group))
     group.attrs.update(
         task=demo.task,
         style=demo.style,
