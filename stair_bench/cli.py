@@ -50,6 +50,8 @@ def cmd_video(args: argparse.Namespace) -> None:
     if not 1 <= len(args.paths) <= 2:
         raise ConfigError("video takes [FILE] OUT: a demo file and an output .mp4, or just OUT with --task")
     args.file, args.out = (None, *args.paths) if len(args.paths) == 1 else args.paths
+    if Path(args.out).is_dir():  # checked before anything is rendered
+        raise ConfigError(f"{args.out} is a folder; give the file to write, e.g. {Path(args.out) / 'clip.mp4'}")
     if args.file is not None:
         if args.task is not None or args.state is not None:
             raise ConfigError("give either a demo FILE (with --demo) or --task, not both")
@@ -113,6 +115,10 @@ def cmd_export(args: argparse.Namespace) -> None:
             files.append(item)
         else:
             raise ConfigError(f"{item}: no such file or folder")
+    from stair_bench.data.reader import DemoFile
+
+    for f in files:  # every input opens (schema, attributes) before the output folder exists
+        DemoFile(f).close()
     for path in export_lerobot(files, args.out, args.fps, progress=not args.quiet):
         print(f"wrote {path}")
 

@@ -161,6 +161,10 @@ def test_bit_rot_in_an_array_fails_its_checksum(tmp_path, state_file):
             f.demo(1)
     with pytest.raises(DatasetError, match="checksum"):
         DemoDataset(path, cameras=[])
+    with DemoFile(path) as f:  # one array read alone (what `stats` does) is checked too
+        f.array(0, "actions")
+        with pytest.raises(DatasetError, match=r"demo_1/actions does not match its checksum"):
+            f.array(1, "actions")
 
 
 def test_bit_rot_in_an_image_chunk_is_an_error(tmp_path, image_file):

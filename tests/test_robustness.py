@@ -311,7 +311,16 @@ def test_report_on_a_missing_or_broken_folder_writes_nothing(tmp_path, capsys):
     assert not (tmp_path / "nothere").exists()
     run = tmp_path / "runs" / "r"
     run.mkdir(parents=True)
-    for content in (b'{"profile": "p", "policy": "a", "data": "b", "trials": 5}', b'{"trials": "\xff\xfe"}'):
+    good = '{"task": "stack_bowls", "level": "easy", "seed": 1, "success": false, "steps": 3}'
+    wrong = [  # a string counted as a success, a task that is a number, a run named by a list
+        good.replace("false", '"yes"'),
+        good.replace('"stack_bowls"', "5"),
+        good.replace("3}", '"forty"}'),
+    ]
+    cases = [b'{"profile": "p", "policy": "a", "data": "b", "trials": 5}', b'{"trials": "\xff\xfe"}']
+    cases += [f'{{"profile": "p", "policy": "a", "data": "b", "trials": [{good}, {w}]}}'.encode() for w in wrong]
+    cases.append(f'{{"profile": 3, "policy": [1, 2], "data": "b", "trials": [{good}]}}'.encode())
+    for content in cases:
         (run / "results.json").write_bytes(content)
         assert main(["report", str(tmp_path / "runs")]) == 2
         err = capsys.readouterr().err
@@ -328,3 +337,34 @@ def test_probe_frames_and_a_missing_vae_path_are_one_line(tmp_path, capsys):
         probe(tmp_path, frames=0)
     with pytest.raises(ConfigError, match="not a folder with a diffusers VAE"):
         StairConfig(vae_path=str(tmp_path / "nonexistent"))
+
+
+def test_a_vae_folder_without_weights_is_one_line(tmp_path):
+    from stair_bench.errors import ConfigError
+    from stair_bench.policy.stair import VideoEncoder
+
+    (tmp_path / "config.json").write_text('{"_class_name": "AutoencoderKLWan"}')
+    with pytest.raises(ConfigError, match="not a loadable diffusers AutoencoderKLWan"):
+        VideoEncoder(str(tmp_path))
+
+
+def test_a_file_missing_its_attributes_is_refused(tmp_path, afile):
+    import h5py
+
+    from stair_bench.data.reader import DemoFile
+    from stair_bench.data.store import DatasetError
+    from stair_bench.demos.generate import generate
+
+    path = generate(TASK, "fluent", 1, seed=0, out=tmp_path, images=False, progress=False)
+    with h5py.File(path, "r+") as f:
+        del f.attrs["attempts"]
+    with pytest.raises(DatasetError, match=r"lacks the file attributes \['attempts'\]"):
+        DemoFile(path)
+    with pytest.raises(DatasetError, match="lacks the file attributes"):
+        generate(TASK, "fluent", 2, seed=0, out=tmp_path, images=False, progress=False)
+
+
+def test_video_onto_a_folder_is_refused_before_rendering(tmp_path, capsys):
+    assert main(["video", "--task", TASK, str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "is a folder" in err and "Traceback" not in err and not list(tmp_path.iterdir())

@@ -11,7 +11,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from stair_bench.data.schema import DEMO_ATTRS, FRAME_KEYS, SCHEMA, DatasetError
+from stair_bench.data.schema import DEMO_ATTRS, FILE_ATTRS, FRAME_KEYS, SCHEMA, DatasetError
 from stair_bench.robot import CAMERAS
 
 
@@ -36,6 +36,10 @@ def open_demo_file(path: str | os.PathLike) -> h5py.File:
         raise DatasetError(
             f"{path}: written with schema {schema!r}; this stair-bench reads {SCHEMA!r}: regenerate the file"
         )
+    missing = [a for a in FILE_ATTRS if a not in f.attrs]
+    if missing:
+        f.close()
+        raise DatasetError(f"{path}: lacks the file attributes {missing}; it is damaged or foreign: regenerate it")
     return f
 
 
@@ -168,13 +172,18 @@ class DemoFile:
         self._verify(i, out)
         return out
 
-    def _verify(self, i: int, arrays: dict[str, np.ndarray]) -> None:
-        """Arrays against the checksums the writer recorded (files from before them: none)."""
+    def _verify(self, i: int, arrays: dict[str, np.ndarray], only: str | None = None) -> None:
+        """Arrays against the checksums the writer recorded (files from before them: none);
+        `only`: just that array (read alone)."""
         recorded = self.groups[i].attrs.get("checksums")
         if recorded is None:
             return
         want = json.loads(recorded)
-        have = array_checksums(self.groups[i], arrays)
+        if only is not None:
+            want = {only: want[only]} if only in want else {}
+            have = {only: zlib.crc32(np.ascontiguousarray(arrays[only]).tobytes())}
+        else:
+            have = array_checksums(self.groups[i], arrays)
         bad = sorted(k for k in want if have.get(k) != want[k])
         if bad:
             raise DatasetError(
@@ -183,7 +192,12 @@ class DemoFile:
             )
 
     def array(self, i: int, key: str) -> np.ndarray:
-        return self._read(i, key, self.groups[i][key])
+        """One array of demo i, checked against its recorded checksum (images: zlib's own)."""
+        ds = self.groups[i][key]
+        out = self._read(i, key, ds)
+        if not is_image(ds):
+            self._verify(i, {key: out}, only=key)
+        return out
 
     def _read(self, i: int, key: str, ds: h5py.Dataset) -> np.ndarray:
         try:

@@ -8,6 +8,7 @@ from __future__ import annotations
 from stair_bench.errors import StairBenchError
 
 SCHEMA = "stair-bench-demos/1"
+FILE_ATTRS = ("task", "style", "config", "attempts", "failed_seeds", "next_index")
 DEMO_ATTRS = ("task", "style", "seed", "success", "num_samples")
 FRAME_KEYS = ("actions", "phase", "key_conditions", "key_moment", "pose_error", "states", "obs/qpos")
 

@@ -52,10 +52,9 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
     for path in paths:
         try:
             res = json.loads(path.read_text())
+            check_results(res)
             key = f"{res['profile']}:{res['policy']}/{res['data']}"
             trials = res["trials"]
-            if not isinstance(trials, list) or not all(isinstance(t, dict) and "success" in t for t in trials):
-                raise TypeError("its trials are not a list of trial records")
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
             reason = "not UTF-8 text" if isinstance(e, UnicodeDecodeError) else str(e)
             raise ConfigError(f"{path}: not a stair-bench results file ({reason}); rerun `stair-bench eval`") from None
@@ -69,6 +68,28 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
         cell["train_steps"].add(res.get("train_steps"))
         cell["encoder"] = res.get("encoder")
     return cells
+
+
+#: What every results file and trial holds, and of which type (bool is not an int here).
+RUN_FIELDS = {"profile": str, "policy": str, "data": str, "trials": list}
+TRIAL_FIELDS = {"task": str, "level": str, "seed": int, "success": bool, "steps": int}
+
+
+def check_results(res: Any) -> None:
+    """A TypeError naming the first field of a results file (or of one of its trials) that is
+    missing or of the wrong type: a report counts only what trials truly record."""
+
+    def wrong(record: Any, fields: dict[str, type], where: str) -> None:
+        if not isinstance(record, dict):
+            raise TypeError(f"{where} is not a record")
+        for name, kind in fields.items():
+            value = record.get(name)
+            if value is None or not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+                raise TypeError(f"{where}: {name!r} is {json.dumps(value)}, not a {kind.__name__}")
+
+    wrong(res, RUN_FIELDS, "the run")
+    for i, t in enumerate(res["trials"]):
+        wrong(t, TRIAL_FIELDS, f"trial {i}")
 
 
 def rate(trials: list[dict]) -> dict[str, Any]:

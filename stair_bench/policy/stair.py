@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stair_bench.errors import ConfigError
 from stair_bench.geometry import POSE_SLOT
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
 from stair_bench.policy.base import Budget, ModelConfig, Policy, PolicyConfig, TrainingData
@@ -60,7 +61,6 @@ class StairConfig(PolicyConfig):
     table: ClassVar[str] = "stair"
 
     def __post_init__(self) -> None:
-        from stair_bench.errors import ConfigError
 
         if not 0.0 <= self.stage1_fraction <= 1.0:
             raise ConfigError(f"[stair] stage1_fraction must be in [0, 1], got {self.stage1_fraction}")
@@ -97,7 +97,14 @@ class VideoEncoder(nn.Module):
         if path:
             from diffusers import AutoencoderKLWan
 
-            self.vae = AutoencoderKLWan.from_pretrained(path)
+            try:
+                self.vae = AutoencoderKLWan.from_pretrained(path)
+            except (OSError, ValueError, TypeError, KeyError) as e:  # no weights, a foreign config
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise ConfigError(
+                    f"vae_path {path}: not a loadable diffusers AutoencoderKLWan ({first}); point it at a Wan 2.1 VAE "
+                    "folder (config.json + weights) or leave it empty to pre-train the small VAE"
+                ) from None
             self.name = f"wan2.1-vae ({path})"
         else:
             self.vae = small_wan_vae(z_dim, base_dim)
