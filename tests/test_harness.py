@@ -409,6 +409,7 @@ def test_non_finite_demo_data_or_loss_stops_training_in_one_line(tmp_path, data_
 
     import h5py
 
+    from stair_bench.data.reader import array_checksums
     from stair_bench.harness.data import ensure_data
 
     (good,) = ensure_data(TASKS, "fluent", PROFILES["smoke"], data_dir / "smoke")
@@ -416,8 +417,9 @@ def test_non_finite_demo_data_or_loss_stops_training_in_one_line(tmp_path, data_
     bad_dir = tmp_path / "bad"
     (bad_dir / "smoke" / "stack_bowls").mkdir(parents=True)
     shutil.copy(good, bad_dir / "smoke" / "stack_bowls" / "fluent.h5")
-    with h5py.File(bad_dir / "smoke" / "stack_bowls" / "fluent.h5", "a") as f:
+    with h5py.File(bad_dir / "smoke" / "stack_bowls" / "fluent.h5", "a") as f:  # NaN as written (checksum agrees)
         f["data/demo_0/actions"][5, 3] = np.nan
+        f["data/demo_0"].attrs["checksums"] = json.dumps(array_checksums(f["data/demo_0"]))
     argv = ["train", "--policy", "bc", "--tasks", *TASKS, "--out", str(tmp_path / "runs"), "--device", "cpu"]
     assert main([*argv, "--data-dir", str(bad_dir)]) == 2
     err = capsys.readouterr().err.strip()

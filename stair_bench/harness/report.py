@@ -62,8 +62,10 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
             key, {"trials": [], "runs": [], "data_files": set(), "train_steps": set(), "compute": []}
         )
         cell["trials"] += trials
-        cell["compute"].append({**res.get("compute", {}), "trials": len(trials)})
+        tasks = sorted({t["task"] for t in trials})
+        cell["compute"].append({**res.get("compute", {}), "trials": len(trials), "tasks": tasks})
         cell["runs"].append(str(path.parent))
+        cell.setdefault("run_tasks", []).append(tasks)
         cell["data_files"].update(res.get("data_files", []))
         cell["train_steps"].add(res.get("train_steps"))
         cell["encoder"] = res.get("encoder")
@@ -200,7 +202,7 @@ def plot_losses(cells: dict[str, dict], out: Path, title: str) -> bool:
     fig, ax = plt.subplots(figsize=(7, 4))
     drawn = 0
     for name, cell in sorted(cells.items()):
-        for run in cell["runs"]:
+        for run, tasks in zip(cell["runs"], cell.get("run_tasks", [[]] * len(cell["runs"])), strict=True):
             log = Path(run) / "log.jsonl"
             if not log.exists():
                 continue
@@ -211,7 +213,8 @@ def plot_losses(cells: dict[str, dict], out: Path, title: str) -> bool:
             steps, loss = np.array([r["step"] for r in rows]), np.array([r["loss"] for r in rows])
             k = min(50, len(loss))
             smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
-            ax.plot(steps[k - 1 :], smooth, label=name if drawn < 12 else None)
+            label = run_label(name, cell, tasks)
+            ax.plot(steps[k - 1 :], smooth, label=label if drawn < 12 else None)
             drawn += 1
     if drawn:
         ax.set(xlabel="training step", ylabel="loss (running mean of 50 logs)", title=title, yscale="log")
@@ -226,20 +229,36 @@ def _minutes(seconds: float | None, estimated: bool = False) -> str:
     return "-" if seconds is None else f"{'~' if estimated else ''}{seconds / 60:.0f} min"
 
 
+def run_label(name: str, cell: dict, tasks: list[str]) -> str:
+    """A run's name in a figure or table: its cell, and its task where a cell pools one run per
+    task (the per-task state profile)."""
+    return f"{name} ({tasks[0]})" if len(cell["runs"]) > 1 and len(tasks) == 1 else name
+
+
 def compute_lines(named: dict[str, dict]) -> list[str]:
-    """Per cell and run: training samples and wall time, evaluation trials and rollout time."""
+    """Per cell and run: training samples and wall time, evaluation trials and rollout time;
+    a cell of several runs gets a total line."""
     out = ["| row | training samples | training wall | eval trials | eval rollouts (worker time) | workers |",
            "|---|---|---|---|---|---|"]  # fmt: skip
+
+    def line(label: str, samples, wall, estimated: bool, trials: int, rollout_s, workers) -> str:
+        train = f"{samples / 1e6:.2f} M | {_minutes(wall, estimated)}" if samples else "- | -"
+        return f"| {label} | {train} | {trials} | {_minutes(rollout_s)} | {workers} |"
+
     for name, c in sorted(named.items()):
-        for comp in c.get("compute", []):
-            if not comp.get("train_samples") and not comp.get("eval"):
-                continue
+        comps = [x for x in c.get("compute", []) if x.get("train_samples") or x.get("eval")]
+        for comp in comps:
             wall = comp.get("train_wall_s", comp.get("train_wall_s_estimated"))
             ev = comp.get("eval", {})
-            samples = comp.get("train_samples")
-            train = f"{samples / 1e6:.2f} M | {_minutes(wall, 'train_wall_s' not in comp)}" if samples else "- | -"
-            evaluation = f"{comp['trials']} | {_minutes(ev.get('rollout_s'))} | {ev.get('workers', '-')}"
-            out.append(f"| {name} | {train} | {evaluation} |")
+            label = run_label(name, c, comp.get("tasks", []))
+            out.append(line(label, comp.get("train_samples"), wall, "train_wall_s" not in comp, comp["trials"],
+                            ev.get("rollout_s"), ev.get("workers", "-")))  # fmt: skip
+        if len(comps) > 1:
+            total = {k: sum(x.get(k) or 0 for x in comps) for k in ("train_samples", "trials")}
+            wall = sum(x.get("train_wall_s", x.get("train_wall_s_estimated")) or 0 for x in comps)
+            rollout = sum(x.get("eval", {}).get("rollout_s") or 0 for x in comps)
+            out.append(line(f"**{name}, all {len(comps)} runs**", total["train_samples"], wall,
+                            any("train_wall_s" not in x for x in comps), total["trials"], rollout, "-"))  # fmt: skip
     return out if len(out) > 2 else []
 
 
