@@ -234,6 +234,8 @@ def test_other_data_with_the_same_header_is_another_run(tmp_path, smoke_run):
     shutil.copy(src, data / "fluent.h5")
     same = train("baseline", "fluent", [TASK], "smoke", smoke_run.parent, tmp_path / "data", "cpu", progress=False)
     assert same == smoke_run  # the same data in another folder: the same run
+    recorded = json.loads((smoke_run / "config.json").read_text())["data_files"][0]["path"]
+    assert str(tmp_path / "data") not in recorded  # which keeps its first record
     with h5py.File(data / "fluent.h5", "r+") as f:  # the same generator header, other (whole) content
         f["data/demo_0/actions"][0] += 0.01
         f["data/demo_0"].attrs["checksums"] = json.dumps(array_checksums(f["data/demo_0"]))

@@ -90,7 +90,8 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
     from tqdm import tqdm
 
     prof, seed = spec.profile, spec.seed
-    write_config(run, spec)
+    if not (run / "config.json").exists():  # a run keeps its first record (the same data elsewhere: the same run)
+        write_config(run, spec)
     config = spec.to_json()
     # (a policy trained elsewhere may hold no parameters: a placeholder keeps the checkpoint's shape)
     params = list(model.parameters()) or [torch.nn.Parameter(torch.zeros(()))]
