@@ -117,8 +117,10 @@ def cmd_export(args: argparse.Namespace) -> None:
             raise ConfigError(f"{item}: no such file or folder")
     from stair_bench.data.reader import DemoFile
 
-    for f in files:  # every input opens (schema, attributes) before the output folder exists
-        DemoFile(f).close()
+    for path in files:  # every input opens and passes its checksums before the output folder exists
+        with DemoFile(path) as f:
+            for i in range(len(f)):
+                f.demo(i, images=False)
     for path in export_lerobot(files, args.out, args.fps, progress=not args.quiet):
         print(f"wrote {path}")
 

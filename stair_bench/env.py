@@ -293,3 +293,9 @@ def capture_range(task: str) -> float:
     clearance = env.task.insertion(env.data).clearance
     env.close()
     return float(clearance)
+
+
+# What gymnasium reads before it calls the entry point: "human" is listed so that it is passed
+# through (the env refuses it where there is no display), "rgb_array" so that gymnasium wraps
+# the "_list" modes (RenderCollection) itself.
+make_gym_env.metadata = {**StairBenchEnv.metadata, "render_modes": ["rgb_array", "human"]}  # type: ignore[attr-defined]

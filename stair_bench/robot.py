@@ -13,7 +13,7 @@ import functools
 import hashlib
 import json
 import sys
-from typing import Literal
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
@@ -135,9 +135,23 @@ def camera_rig_id(cameras: tuple[str, ...]) -> str:
     unknown = sorted(set(cameras) - specs.keys())
     if unknown:
         raise ConfigError(f"unknown cameras {unknown}; the platform has {[c.name for c in platform.cameras]}")
-    look = {"cameras": [specs[c] for c in cameras], "table": [platform.table_size, platform.table_rgba],
-            "scene": platform.scene}  # fmt: skip
-    return hashlib.sha256(json.dumps(look, sort_keys=True).encode()).hexdigest()[:12]
+    look = {"version": RIG_VERSION, "cameras": [specs[c] for c in cameras], "scene": platform.scene,
+            "table": [platform.table_size, platform.table_center_x, platform.table_rgba],
+            "arms": platform.arm_base_pos}  # fmt: skip
+    return hashlib.sha256(json.dumps(_floats(look), sort_keys=True).encode()).hexdigest()[:12]
+
+
+#: Bump when code (not platform.toml) changes what the cameras see: lights, the room's build.
+RIG_VERSION = 1
+
+
+def _floats(x: Any) -> Any:
+    """Numbers as floats, sequences as lists: 56 and 56.0 in a TOML file are the same rig."""
+    if isinstance(x, dict):
+        return {k: _floats(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_floats(v) for v in x]
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else x
 
 
 @functools.lru_cache(maxsize=1)

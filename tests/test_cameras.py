@@ -112,3 +112,31 @@ def test_segmentation_ids_are_geoms_of_this_model():
     assert geoms.any() and (seg[..., 0][geoms] < env.model.ngeom).all()
     assert np.isin(env.model.geom("table").id, seg[..., 0][geoms])
     env.close()
+
+
+def test_an_image_run_is_evaluated_only_under_its_own_camera_rig():
+    from types import SimpleNamespace
+
+    from stair_bench.errors import ConfigError
+    from stair_bench.harness.config import get_profile
+    from stair_bench.harness.evaluate import check_rig
+
+    cpu, state = get_profile("cpu"), get_profile("state")
+    ours = {"config": {"camera_rig": robot.camera_rig_id(tuple(cpu.cameras))}}
+    check_rig(SimpleNamespace(profile=cpu, data_files=[ours]), "run")
+    old = {"config": {"image_size": 64}}  # a file from before the record
+    with pytest.raises(ConfigError, match=r"camera rig None .* retrain"):
+        check_rig(SimpleNamespace(profile=cpu, data_files=[old]), "run")
+    check_rig(SimpleNamespace(profile=state, data_files=[old]), "run")  # its policy sees no image
+
+
+def test_the_rig_id_does_not_depend_on_how_a_number_is_written(monkeypatch):
+    platform = robot.load_platform()
+    base = robot.camera_rig_id(robot.CAMERAS)
+    as_int = tuple(robot.dataclasses.replace(c, fovy_deg=int(c.fovy_deg)) if c.fovy_deg == int(c.fovy_deg) else c
+                   for c in platform.cameras)  # fmt: skip
+    monkeypatch.setattr(robot, "load_platform", lambda: robot.dataclasses.replace(platform, cameras=as_int))
+    assert robot.camera_rig_id(robot.CAMERAS) == base
+    shifted = robot.dataclasses.replace(platform, table_center_x=platform.table_center_x + 0.1)
+    monkeypatch.setattr(robot, "load_platform", lambda: shifted)
+    assert robot.camera_rig_id(robot.CAMERAS) != base

@@ -130,3 +130,6 @@ def test_gym_make_human_without_display_says_so(monkeypatch):
     env = gymnasium.make("StairBench/StackBowls-v0", obs_mode="state")
     assert env.unwrapped.task.name == "stack_bowls"
     env.close()
+    env = gymnasium.make("StairBench/StackBowls-v0", obs_mode="state", render_mode="rgb_array_list")
+    assert type(env).__name__ == "RenderCollection"  # gymnasium still wraps the list modes
+    env.close()

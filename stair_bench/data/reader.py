@@ -47,7 +47,8 @@ def header_mismatch(have: Any, want: Any, key: str) -> str | None:
     """The first setting in which a recorded header differs from the wanted one, as
     "key = have (wanted: want)", or None; nested settings are named by their path."""
     if isinstance(want, dict) and isinstance(have, dict):
-        for k in sorted(want.keys() | have.keys()):
+        for k in sorted(want.keys() | have.keys(), key=lambda k: (k == "camera_rig", k)):  # the rig last: other
+            # differences (seed, image size) say more about an old file than its missing rig record
             found = header_mismatch(have.get(k), want.get(k), f"{key}.{k}")
             if found:
                 return found

@@ -79,6 +79,7 @@ def evaluate(
     finished trial goes to the run's trials journal at once, so a killed eval keeps its trials
     and the same command continues; results.json is replaced only when every trial is in."""
     _, spec, step, _ = load_run(checkpoint, device)
+    check_rig(spec, checkpoint)
     trials = spec.profile.trials if trials is None else trials
     if trials < 1 or workers < 1:  # checked before anything is written: results.json stays as it was
         raise ConfigError(f"--trials and --workers must be >= 1, got {trials} and {workers}")
@@ -106,6 +107,23 @@ def evaluate(
 
 JOURNAL = "trials.jsonl"  # each finished trial as it lands: a killed eval resumes from it (removed when done)
 PROTOCOLS = ("full", "recovery")
+
+
+def check_rig(spec, where) -> None:
+    """An image-track run is evaluated only under the camera rig its training images came from
+    (a state-track run's policy sees no image, so any rig will do)."""
+    from stair_bench.robot import camera_rig_id
+
+    if spec.profile.obs_mode != "rgb" or not spec.data_files:
+        return
+    now = camera_rig_id(tuple(spec.profile.cameras))
+    recorded = sorted({str((f.get("config") or {}).get("camera_rig")) for f in spec.data_files})
+    if now not in recorded:
+        raise ConfigError(
+            f"{where}: trained on images of camera rig {', '.join(recorded)} and the cameras are now rig {now} "
+            "(assets/platform.toml or the room changed since): evaluate it with the stair-bench it was trained "
+            "with, or retrain it"
+        )
 
 
 def _trial_id(task: str, seed: int, m) -> tuple:

@@ -99,8 +99,8 @@ class VideoEncoder(nn.Module):
 
             try:
                 self.vae = AutoencoderKLWan.from_pretrained(path)
-            except (OSError, ValueError, TypeError, KeyError) as e:  # no weights, a foreign config
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            except (OSError, ValueError) as e:  # no weights, a foreign config
+                first = f"{type(e).__name__}: " + (str(e).strip().splitlines() or [""])[0]
                 raise ConfigError(
                     f"vae_path {path}: not a loadable diffusers AutoencoderKLWan ({first}); point it at a Wan 2.1 VAE "
                     "folder (config.json + weights) or leave it empty to pre-train the small VAE"
