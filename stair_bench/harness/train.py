@@ -15,6 +15,7 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -35,22 +36,14 @@ def task_names(tasks: list[str] | None = None) -> list[str]:
 
 
 def train_row(
-    policy: str,
-    data: str,
-    tasks: list[str] | None = None,
-    profile: str = "smoke",
-    out: str | Path = "runs",
-    data_dir: str | Path = "data",
-    device: str = "auto",
-    seed: int = 0,
-    progress: bool = True,
+    policy: str, data: str, tasks: list[str] | None = None, profile: str = "smoke", *args: Any, **kwargs: Any
 ) -> list[Path]:
     """A row of the study: one run on the tasks' mixture, or, with a `per_task` profile, one
-    run per task (the report pools a row's runs by policy, data and profile)."""
+    run per task (the report pools a row's runs by policy, data and profile). The arguments
+    after `profile` are `train`'s (out, data_dir, device, seed, progress)."""
     names = task_names(tasks)
-    if get_profile(profile).per_task:
-        return [train(policy, data, [t], profile, out, data_dir, device, seed, progress) for t in names]
-    return [train(policy, data, names, profile, out, data_dir, device, seed, progress)]
+    groups = [[t] for t in names] if get_profile(profile).per_task else [names]
+    return [train(policy, data, group, profile, *args, **kwargs) for group in groups]
 
 
 def train(
