@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from stair_bench.env import StairBenchEnv
-from stair_bench.harness import recovery
+from stair_bench.harness import handover_cache, recovery
 from tests.task_helpers import PAPER_TASKS
 
 SEED = recovery.RECOVERY_SEED_BASE + 1
@@ -34,9 +34,16 @@ def test_the_handover_is_in_the_alignment_region_and_offsets_land_where_asked(ta
         assert abs(r["measured_rotation_rad"] - abs(r["rotation_rad"])) <= 0.1 * abs(r["rotation_rad"]) + 0.02
 
 
-def test_a_trial_is_a_function_of_seed_and_offset(envs):
-    env = envs["stack_lego"]
+@pytest.fixture
+def cold(tmp_path, monkeypatch):
+    """No hand-over computed yet: an empty disk cache and none kept in the process."""
+    monkeypatch.setenv("STAIR_BENCH_CACHE", str(tmp_path / "cache"))
     recovery._HANDOVERS.clear()
+    return tmp_path / "cache"
+
+
+def test_a_trial_is_a_function_of_seed_and_offset(envs, cold):
+    env = envs["stack_lego"]
     a = recovery.start(env, SEED, 2)  # computes the hand-over
     qa = env.data.qpos.copy()
     b = recovery.start(env, SEED, 2)  # restores it
@@ -46,17 +53,50 @@ def test_a_trial_is_a_function_of_seed_and_offset(envs):
     assert recovery.start(env, SEED, 1)["direction"] == a["direction"]  # one direction per seed, every m
 
 
-def test_an_image_track_handover_is_planned_without_rendering(envs, monkeypatch):
+def test_a_start_is_computed_once_per_machine_and_a_damaged_entry_again(envs, cold, monkeypatch):
+    """The perturbed hand-over is cached on disk: another process (here: the process's own
+    memo cleared) restores it without running the plan, to the same state and record."""
+    env = envs["insert_flowers"]
+    fresh = recovery.start(env, SEED, 1)
+    state = env.data.qpos.copy(), env.data.qvel.copy(), env.data.ctrl.copy()
+    recovery._HANDOVERS.clear()
+    planned = []
+    real = recovery.run_to_handover
+    monkeypatch.setattr(recovery, "run_to_handover", lambda *a, **k: planned.append(a) or real(*a, **k))
+    env.reset(seed=SEED + 5)
+    assert recovery.start(env, SEED, 1) == fresh and not planned
+    assert all(np.array_equal(x, y) for x, y in zip(state, (env.data.qpos, env.data.qvel, env.data.ctrl), strict=True))
+    entry = handover_cache.entry_path("insert_flowers", SEED, 1)
+    entry.write_bytes(entry.read_bytes()[:40])  # torn
+    assert recovery.start(env, SEED, 1) == fresh and len(planned) == 1
+    assert np.array_equal(state[0], env.data.qpos)
+    assert handover_cache.load("insert_flowers", SEED, 1) is not None  # rewritten
+
+
+def test_a_seed_the_plan_fails_is_cached_as_failed(envs, cold, monkeypatch):
+    def fail(env, seed, style="fluent"):
+        raise recovery.NoHandoverError(f"{env.task.name} seed {seed}: the episode ended before the hand-over")
+
+    monkeypatch.setattr(recovery, "run_to_handover", fail)
+    with pytest.raises(recovery.NoHandoverError, match="before the hand-over"):
+        recovery.start(envs["stack_bowls"], SEED, 0)
+    monkeypatch.undo()
+    monkeypatch.setenv("STAIR_BENCH_CACHE", str(cold))
+    with pytest.raises(recovery.NoHandoverError, match="before the hand-over"):  # from the cache
+        recovery.start(envs["stack_bowls"], SEED, 0)
+
+
+def test_an_image_track_handover_is_planned_without_rendering(envs, cold, monkeypatch):
     """The plan to the hand-over runs on a state-only env; the image env only restores it (and
     renders the trial's own frames)."""
     image_env = StairBenchEnv("stack_lego", obs_mode="rgb", image_size=32, cameras=("primary",))
     renders = []
     monkeypatch.setattr(image_env, "render_camera", lambda *a, **k: renders.append(a) or np.zeros((32, 32, 3)))
-    recovery._HANDOVERS.clear()
     on_image = recovery.start(image_env, SEED, 2)
     q_image = image_env.data.qpos.copy()
     assert len(renders) <= 2  # not one per plan step (the plan runs ~200 of them)
     recovery._HANDOVERS.clear()
+    monkeypatch.setenv("STAIR_BENCH_CACHE", str(cold.parent / "other"))
     on_state = recovery.start(envs["stack_lego"], SEED, 2)
     assert on_image == on_state and np.allclose(q_image, envs["stack_lego"].data.qpos, atol=1e-9)
     image_env.close()

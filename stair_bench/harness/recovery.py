@@ -33,6 +33,7 @@ from stair_bench.demos.handover import (
     run_to_handover,
 )
 from stair_bench.env import StairBenchEnv
+from stair_bench.harness import handover_cache
 from stair_bench.harness.rollout import drive, make_env, table
 
 RECOVERY_SEED_BASE = 1_500_000_000
@@ -82,25 +83,44 @@ def _planner(env: StairBenchEnv) -> StairBenchEnv:
 
 def start(env: StairBenchEnv, seed: int, m: float) -> dict:
     """Put `env` at trial (seed, m)'s perturbed hand-over; returns what the trial records of it.
-    The nominal hand-over of a seed is computed once per process and restored after."""
+    The start is computed once per machine (`handover_cache`) and restored after: it depends
+    on the task, the seed and m alone, so every row of a study shares it."""
+    name = env.task.name
+    cached = handover_cache.load(name, seed, m)
+    if cached is None:
+        cached = _compute_start(env, seed, m)
+        handover_cache.save(name, seed, m, *cached)
+    state, record = cached
+    if state is None:
+        raise NoHandoverError(record["handover_failed"])
+    env.reset(seed=seed)  # the episode's bookkeeping; the state is then the perturbed hand-over's
+    restore(env, state)
+    env.physics_error = record.get("perturb_physics_error")  # an unstable perturbation fails the trial at once
+    return record
+
+
+def _compute_start(env: StairBenchEnv, seed: int, m: float) -> tuple[np.ndarray | None, dict]:
+    """(the perturbed hand-over's state, its record), or (None, why) where the plan failed
+    before its hand-over. The nominal hand-over of a seed is kept per process for its other m."""
     key = (env.task.name, seed)
     planner = _planner(env)
     if key not in _HANDOVERS:
-        h = run_to_handover(planner, seed)
+        try:
+            h = run_to_handover(planner, seed)
+        except NoHandoverError as e:
+            return None, {"handover_failed": str(e)}
         _HANDOVERS[key] = (h.state, h.insertion)
     state, ins = _HANDOVERS[key]
-    env.reset(seed=seed)  # the episode's bookkeeping; the state is then the hand-over's
-    if planner is not env:
-        planner.reset(seed=seed)
+    planner.reset(seed=seed)
     restore(planner, state)
     spec = perturbation(ins, m, seed)
     record = {**spec, **perturb(planner, ins, spec)}
     record["handover_pose_error"] = [float(x) for x in planner.task.pose_error(planner.data)]
-    if planner is not env:  # the perturbed state, moved into the trial's env
-        moved = np.empty(mujoco.mj_stateSize(planner.model, STATE_SPEC))
-        mujoco.mj_getState(planner.model, planner.data, moved, STATE_SPEC)
-        restore(env, moved)
-    return record
+    if planner.physics_error:
+        record["perturb_physics_error"] = planner.physics_error
+    moved = np.empty(mujoco.mj_stateSize(planner.model, STATE_SPEC))
+    mujoco.mj_getState(planner.model, planner.data, moved, STATE_SPEC)
+    return moved, record
 
 
 def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:

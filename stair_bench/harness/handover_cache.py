@@ -1,0 +1,80 @@
+"""The recovery protocol's start states, kept on disk (issue 19's cost).
+
+A recovery trial's start, the scripted plan run to its hand-over and the held object then moved
+by m capture ranges through the servo, depends on the task, the seed and m alone: not on the
+policy, the row or the worker. Computing it costs 0.2-7 s (the plan's transport, the servo's
+IK), as much as the trial itself on some tasks, so it is computed once per machine and restored
+after, for every row of a study.
+
+An entry is the MuJoCo integration state after the perturbation plus what the trial records of
+it. Its key covers everything that could change that state: the package's source, its assets,
+the MuJoCo, mink and numpy versions and the Menagerie model. Any edit to the code therefore
+starts a new cache (a miss costs compute, never a wrong start). A damaged or unreadable entry
+is recomputed and rewritten.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import pathlib
+import zipfile
+from typing import Any
+
+import numpy as np
+
+from stair_bench.paths import asset_path, atomic_write, cache_dir
+
+CACHE_VERSION = 1
+
+
+@functools.cache
+def code_key() -> str:
+    """A hash of what a hand-over is computed from: source, assets, library versions, model."""
+    from importlib.metadata import version
+
+    import mujoco
+
+    from stair_bench.robot import menagerie_model_id
+
+    h = hashlib.sha256(f"v{CACHE_VERSION}".encode())
+    package = pathlib.Path(__file__).resolve().parents[1]
+    files = sorted(package.rglob("*.py")) + sorted(p for p in asset_path().rglob("*") if p.is_file())
+    for path in files:
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    for part in (mujoco.__version__, version("mink"), np.__version__, menagerie_model_id()):
+        h.update(part.encode())
+    return h.hexdigest()[:16]
+
+
+def entry_path(task: str, seed: int, m: float) -> pathlib.Path:
+    return cache_dir() / "handovers" / code_key() / task / f"{seed}-m{float(m):g}.npz"
+
+
+def load(task: str, seed: int, m: float) -> tuple[np.ndarray | None, dict[str, Any]] | None:
+    """(state, record) of trial (task, seed, m), state None where the plan failed before its
+    hand-over (record["handover_failed"] says why); None when not cached or unreadable."""
+    path = entry_path(task, seed, m)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as f:
+            record = json.loads(str(f["record"]))
+            state = f["state"] if "state" in f.files else None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):  # JSONDecodeError is a ValueError
+        return None  # a torn or damaged entry: computed again
+    return state, record
+
+
+def save(task: str, seed: int, m: float, state: np.ndarray | None, record: dict[str, Any]) -> None:
+    arrays = {"record": np.array(json.dumps(record))}
+    if state is not None:
+        arrays["state"] = np.asarray(state, np.float64)
+
+    def write(tmp: pathlib.Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+    atomic_write(entry_path(task, seed, m), write)
