@@ -205,7 +205,7 @@ def cmd_run(args: argparse.Namespace) -> None:
 def cmd_report(args: argparse.Namespace) -> None:
     from stair_bench.harness.report import report
 
-    path = report(args.runs, args.out, data_dir=args.data_dir)
+    path = report(args.runs, args.out, data_dir=args.data_dir, published=tuple(args.with_rows or ()))
     if args.claims:
         from stair_bench.harness.claims import format_claims
 
@@ -351,6 +351,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="where report.md and the figures go (default RUNS/report)")
     p.add_argument("--data-dir", help="where runs without recorded data files trained (`train --data-dir`)")
     p.add_argument("--claims", action="store_true", help="also print the table of the paper's claims and verdicts")
+    p.add_argument("--with", dest="with_rows", action="append", metavar="FILE",
+                   help="published rows (a report's rows.json, e.g. assets/results/state_study.json) for the "
+                   "cells RUNS lacks; repeatable")  # fmt: skip
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("probe", help="open-loop checks of a trained run: chunk error; STAIR's use of its condition")

@@ -43,3 +43,66 @@ def test_the_hard_easy_contrast_and_the_recovery_drop_are_bootstrapped():
 def test_trials_needed_grows_as_the_gap_shrinks():
     assert trials_needed(0.5, 0.3) < trials_needed(0.5, 0.45)
     assert trials_needed(0.2, 0.2) is None
+
+
+def _results(run, policy: str, data: str, wins: dict[str, int], n: int, protocol: str = "full") -> None:
+    import json
+
+    levels = {"stack_bowls": "easy", "open_lock": "hard"}
+    offsets = (0, 2) if protocol == "recovery" else (None,)
+    trials = [{"task": t, "level": levels[t], "seed": 10**9 + i, "success": i < k, "steps": 5,
+               **({"m": m} if m is not None else {})}
+              for t, k in wins.items() for m in offsets for i in range(n)]  # fmt: skip
+    run.mkdir(parents=True)
+    name = "results.json" if protocol == "full" else "results_recovery.json"
+    (run / name).write_text(json.dumps({"profile": "state", "policy": policy, "data": data, "trials": trials}))
+
+
+def test_published_rows_round_trip_into_the_same_claims_and_runs_take_precedence(tmp_path):
+    import json
+
+    from stair_bench.harness.report import report
+
+    runs = tmp_path / "runs"
+    _results(runs / "a", "baseline", "deliberate", {"stack_bowls": 18, "open_lock": 12}, 20)
+    _results(runs / "b", "baseline", "fluent", {"stack_bowls": 15, "open_lock": 2}, 20)
+    _results(runs / "c", "baseline", "fluent", {"stack_bowls": 9, "open_lock": 1}, 10, "recovery")
+    direct = json.loads((report(runs, tmp_path / "r1", figures=False).parent / "report.json").read_text())
+    rows = tmp_path / "r1" / "rows.json"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    again = json.loads((report(empty, tmp_path / "r2", figures=False, published=(rows,)).parent
+                        / "report.json").read_text())  # fmt: skip
+    assert again["claims"] == direct["claims"] and again["state"] == direct["state"]
+    assert again["recovery"] == direct["recovery"]
+    assert "published counts" in (tmp_path / "r2" / "report.md").read_text()
+    # a new run of a published cell replaces it; the published rest stays
+    _results(empty / "new", "baseline", "fluent", {"stack_bowls": 20, "open_lock": 20}, 20)
+    mixed = json.loads((report(empty, tmp_path / "r3", figures=False, published=(rows,)).parent
+                        / "report.json").read_text())  # fmt: skip
+    assert mixed["state"]["baseline/fluent"]["overall"]["k"] == 40
+    assert mixed["state"]["baseline/deliberate"]["overall"]["k"] == 30
+
+
+def test_a_broken_published_file_is_one_line_naming_the_row(tmp_path):
+    import json
+
+    import pytest
+
+    from stair_bench.errors import ConfigError
+    from stair_bench.harness.published import load_rows
+
+    row = {"profile": "state", "policy": "bc", "data": "fluent", "protocol": "full",
+           "tasks": {"stack_bowls": {"level": "easy", "k": 7, "n": 5}}}  # fmt: skip
+    bad = tmp_path / "rows.json"
+    bad.write_text(json.dumps({"format": 1, "rows": [row]}))
+    with pytest.raises(ConfigError, match=r"row 0, stack_bowls: \[7, 5\] is not \[successes, trials\]"):
+        load_rows(bad)
+    bad.write_text(json.dumps({"format": 1, "rows": [{**row, "tasks": {"stack_bowls": {"k": 1}}}]}))
+    with pytest.raises(ConfigError, match="row 0: incomplete"):
+        load_rows(bad)
+    bad.write_text("{")
+    with pytest.raises(ConfigError, match="not a published-rows file"):
+        load_rows(bad)
+    with pytest.raises(ConfigError, match="no such published-rows file"):
+        load_rows(tmp_path / "missing.json")

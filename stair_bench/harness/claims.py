@@ -28,6 +28,9 @@ RATE_CLAIMS = [
     ("deliberate > resample at a matched alignment budget", "baseline/deliberate", "resample_matched/fluent"),
     ("STAIR / fluent > baseline / fluent", "stair/fluent", "baseline/fluent"),
     ("STAIR / deliberate > baseline / deliberate", "stair/deliberate", "baseline/deliberate"),
+    # the ablation whose clip is the privileged state window (policies/stair_state.toml)
+    ("STAIR (state clip) / fluent > baseline / fluent", "stair_state/fluent", "baseline/fluent"),
+    ("STAIR (state clip) / deliberate > baseline / deliberate", "stair_state/deliberate", "baseline/deliberate"),
     ("bc: deliberate > fluent (Table 1)", "bc/deliberate", "bc/fluent"),
     ("bc: resample > fluent (Table 1)", "bc_resample/fluent", "bc/fluent"),
 ]

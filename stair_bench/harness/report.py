@@ -435,11 +435,16 @@ def plot_alpha_success(points: list[dict[str, Any]], paper: dict[str, Any], out:
 
 
 def report(
-    runs_dir: str | Path, out: str | Path | None = None, figures: bool = True, data_dir: str | Path | None = None
+    runs_dir: str | Path,
+    out: str | Path | None = None,
+    figures: bool = True,
+    data_dir: str | Path | None = None,
+    published: tuple[str | Path, ...] = (),
 ) -> Path:
-    """Write report.md (and PNG figures) for every profile found under runs_dir. Runs record
-    the data files they trained on; for results that do not, `data_dir` (the `--data-dir` of
-    training) is searched for `<profile>/<task>/<data>.h5`."""
+    """Write report.md (and PNG figures) for every profile found under runs_dir, and rows.json
+    (every cell as counts, `harness/published.py`). Runs record the data files they trained
+    on; for results that do not, `data_dir` (the `--data-dir` of training) is searched for
+    `<profile>/<task>/<data>.h5`. `published` rows-files fill in cells runs_dir lacks."""
     from stair_bench.data.stats import format_stats, plot_stats, public
     from stair_bench.env import capture_range
     from stair_bench.paths import atomic_write
@@ -448,8 +453,16 @@ def report(
     out = Path(out) if out else runs_dir / "report"
     if not runs_dir.is_dir():
         raise ConfigError(f"{runs_dir}: not a folder of runs; pass the --out of `stair-bench run` (e.g. runs)")
+    from stair_bench.harness.published import load_rows, merge, rows_record
+
+    given_full: dict[str, dict] = {}
+    given_recovery: dict[str, dict] = {}
+    for path in published:
+        full_rows, recovery_rows = load_rows(path)
+        given_full, given_recovery = merge(full_rows, given_full), merge(recovery_rows, given_recovery)
     recovery = collect(runs_dir, "results_recovery.json", required=False)
-    cells = collect(runs_dir, required=not recovery)
+    cells = collect(runs_dir, required=not (recovery or given_full or given_recovery))
+    cells, recovery = merge(cells, given_full), merge(recovery, given_recovery)
     out.mkdir(parents=True, exist_ok=True)  # only once there is something to report
     if data_dir is not None:
         from stair_bench.demos.generate import output_path
@@ -486,6 +499,9 @@ def report(
             lines += ["> The smoke profiles are plumbing checks (a few training steps, a trial or two per task): "
                       "their numbers say the harness runs end to end, nothing about the methods.", ""]  # fmt: skip
         for name, c in sorted(named.items()):
+            if c.get("published"):
+                lines.append(f"- {name}: published counts, {c['published']}")
+                continue
             steps = ", ".join(str(s) for s in sorted(c["train_steps"], key=str))
             lines.append(f"- {name}: {len(c['runs'])} run(s), {steps} training steps; encoder: {c['encoder']}")
         lines.append("")
@@ -598,4 +614,6 @@ def report(
     path = out / "report.md"
     atomic_write(path, lambda tmp: Path(tmp).write_text("\n".join(lines)))
     atomic_write(out / "report.json", lambda tmp: Path(tmp).write_text(json.dumps(summary, indent=2)))
+    rows = json.dumps(rows_record(cells, recovery), indent=1)
+    atomic_write(out / "rows.json", lambda tmp: Path(tmp).write_text(rows))
     return path

@@ -1,0 +1,110 @@
+"""Published rows: a study's outcomes as counts, so rows evaluated elsewhere (an earlier machine,
+another lab, the project's own study in `assets/results/`) enter `report` and its claims
+beside new runs without their checkpoints.
+
+A row is what the claims and tables need of it and nothing they would have to invent: per task
+(and per offset m for the recovery protocol) its level, successes and trials, with where and
+when it was measured. `report` writes `rows.json` in this format for every cell it reads;
+`report RUNS --with FILE` reads one back. A cell present in RUNS is taken from its runs; the
+file fills in the rest. Published cells carry no partial credit, compute or probe, and the
+report says which cells are published.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from stair_bench.errors import ConfigError
+
+ROWS_FORMAT = 1
+
+
+def _counts(trials: list[dict], by_m: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for t in trials:
+        row = out.setdefault(t["task"], {"level": t["level"], **({"m": {}} if by_m else {"k": 0, "n": 0})})
+        cell = row["m"].setdefault(f"{t['m']:g}", [0, 0]) if by_m else None
+        if by_m:
+            cell[0] += bool(t["success"])
+            cell[1] += 1
+        else:
+            row["k"] += bool(t["success"])
+            row["n"] += 1
+    return out
+
+
+def rows_record(cells: dict[str, dict], recovery: dict[str, dict]) -> dict[str, Any]:
+    """Every cell of a report as counts (the `rows.json` a report writes)."""
+    rows = []
+    for protocol, group in (("full", cells), ("recovery", recovery)):
+        for key, c in sorted(group.items()):
+            profile, name = key.split(":", 1)
+            policy, data = name.split("/", 1)
+            rows.append({"profile": profile, "policy": policy, "data": data, "protocol": protocol,
+                         "source": c.get("published") or ", ".join(sorted(c["runs"])),
+                         "tasks": _counts(c["trials"], protocol == "recovery")})  # fmt: skip
+    return {"format": ROWS_FORMAT, "rows": rows}
+
+
+def _count(value: Any, where: str) -> tuple[int, int]:
+    if (
+        not isinstance(value, list | tuple)
+        or len(value) != 2
+        or not all(isinstance(x, int) and not isinstance(x, bool) for x in value)
+        or not 0 <= value[0] <= value[1]
+    ):
+        raise ConfigError(f"{where}: {json.dumps(value)} is not [successes, trials] with 0 <= successes <= trials")
+    return value[0], value[1]
+
+
+def _trials(task: str, level: str, k: int, n: int, extra: dict[str, Any]) -> list[dict[str, Any]]:
+    return [{"task": task, "level": level, "success": i < k, "steps": 0, "published": True, **extra} for i in range(n)]
+
+
+def load_rows(path: str | Path) -> tuple[dict[str, dict], dict[str, dict]]:
+    """(full cells, recovery cells) of a published-rows file, keyed as `report.collect` keys
+    them, each trial a record with task, level and success (and m)."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such published-rows file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path}: not a published-rows file ({e}); write one with `stair-bench report`") from None
+    if not isinstance(doc, dict) or doc.get("format") != ROWS_FORMAT or not isinstance(doc.get("rows"), list):
+        raise ConfigError(f"{path}: not a published-rows file (format {ROWS_FORMAT}, as `report` writes rows.json)")
+    full: dict[str, dict] = {}
+    recovery: dict[str, dict] = {}
+    for i, row in enumerate(doc["rows"]):
+        where = f"{path}: row {i}"
+        try:
+            key = f"{row['profile']}:{row['policy']}/{row['data']}"
+            protocol, tasks = row["protocol"], row["tasks"]
+            if protocol not in ("full", "recovery") or not isinstance(tasks, dict):
+                raise TypeError("protocol must be full or recovery, tasks a mapping")
+            trials: list[dict] = []
+            for task, t in tasks.items():
+                if protocol == "full":
+                    trials += _trials(task, t["level"], *_count([t["k"], t["n"]], f"{where}, {task}"), {})
+                else:
+                    for m, kn in t["m"].items():
+                        mv = float(m)
+                        trials += _trials(task, t["level"], *_count(kn, f"{where}, {task}, m={m}"),
+                                          {"m": int(mv) if mv.is_integer() else mv})  # fmt: skip
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            if isinstance(e, ConfigError):
+                raise
+            raise ConfigError(f"{where}: incomplete ({type(e).__name__}: {e})") from None
+        group = full if protocol == "full" else recovery
+        if key in group:
+            raise ConfigError(f"{where}: {key} ({protocol}) appears twice")
+        group[key] = {"trials": trials, "runs": [], "data_files": set(), "train_steps": {None}, "compute": [],
+                      "encoder": None, "published": f"{row.get('source', '?')} (via {path.name})"}  # fmt: skip
+    return full, recovery
+
+
+def merge(runs: dict[str, dict], published: dict[str, dict]) -> dict[str, dict]:
+    """The runs' cells, and each published cell the runs do not have."""
+    return {**{k: v for k, v in published.items() if k not in runs}, **runs}
