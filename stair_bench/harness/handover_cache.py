@@ -7,8 +7,9 @@ IK), as much as the trial itself on some tasks, so it is computed once per machi
 after, for every row of a study.
 
 An entry is the MuJoCo integration state after the perturbation plus what the trial records of
-it. Its key covers everything that could change that state: the package's source, its assets,
-the MuJoCo, mink and numpy versions and the Menagerie model. Any edit to the code therefore
+it. Its key covers everything that could change that state: the platform's, the tasks', the
+demonstrators' and the protocol's source, the platform's assets, the MuJoCo, mink and numpy
+versions and the Menagerie model. Any edit to the code therefore
 starts a new cache (a miss costs compute, never a wrong start). A damaged or unreadable entry
 is recomputed and rewritten.
 """
@@ -40,9 +41,13 @@ def code_key() -> str:
 
     h = hashlib.sha256(f"v{CACHE_VERSION}".encode())
     package = pathlib.Path(__file__).resolve().parents[1]
-    files = sorted(package.rglob("*.py")) + sorted(p for p in asset_path().rglob("*") if p.is_file())
+    # the platform (top-level modules), the scenes and the plans, and the protocol itself; not
+    # the policies, the harness's other modules or the published results
+    files = [*sorted(package.glob("*.py")), *sorted(package.glob("tasks/**/*.py")),
+             *sorted(package.glob("demos/**/*.py")), package / "harness" / "recovery.py",
+             pathlib.Path(__file__).resolve(), asset_path("platform.toml")]  # fmt: skip
     for path in files:
-        h.update(path.name.encode())
+        h.update(str(path.relative_to(path.parents[1])).encode())
         h.update(path.read_bytes())
     for part in (mujoco.__version__, version("mink"), np.__version__, menagerie_model_id()):
         h.update(part.encode())
