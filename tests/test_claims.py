@@ -101,8 +101,31 @@ def test_a_broken_published_file_is_one_line_naming_the_row(tmp_path):
     bad.write_text(json.dumps({"format": 1, "rows": [{**row, "tasks": {"stack_bowls": {"k": 1}}}]}))
     with pytest.raises(ConfigError, match="row 0: incomplete"):
         load_rows(bad)
+    rec = {"profile": "state", "policy": "bc", "data": "fluent", "protocol": "recovery",
+           "tasks": {"stack_bowls": {"level": "easy", "m": {"1": [2, 20], "1.0": [3, 20]}}}}  # fmt: skip
+    bad.write_text(json.dumps({"format": 1, "rows": [rec]}))
+    with pytest.raises(ConfigError, match=r"m='1\.0' is negative, not finite or given twice"):
+        load_rows(bad)
+    bad.write_text(json.dumps({"format": 1, "rows": [{**row, "tasks": {"stack_bowls": {"level": 3, "k": 1, "n": 2}}}]}))
+    with pytest.raises(ConfigError, match="level 3 is not one of"):
+        load_rows(bad)
+    bad.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ConfigError, match="not a published-rows file"):
+        load_rows(bad)
     bad.write_text("{")
     with pytest.raises(ConfigError, match="not a published-rows file"):
         load_rows(bad)
     with pytest.raises(ConfigError, match="no such published-rows file"):
         load_rows(tmp_path / "missing.json")
+
+
+def test_a_bootstrap_claim_does_not_depend_on_the_order_of_trials():
+    import random
+
+    rows = {"baseline/deliberate": _trials(12, 30, "hard") + _trials(20, 30, "easy"),
+            "baseline/fluent": _trials(5, 30, "hard") + _trials(18, 30, "easy")}  # fmt: skip
+    name = "deliberate gain larger on hard than on easy tasks"
+    first = next(c for c in claims(_cells(rows)) if c["claim"] == name)
+    for v in rows.values():
+        random.Random(3).shuffle(v)
+    assert next(c for c in claims(_cells(rows)) if c["claim"] == name) == first

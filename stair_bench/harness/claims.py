@@ -80,6 +80,7 @@ def rate_claim(name: str, better: np.ndarray, worse: np.ndarray) -> dict[str, An
 def bootstrap_claim(name: str, samples: list[np.ndarray], contrast, seed: int = 0) -> dict[str, Any]:
     """P(contrast <= 0) under resampling each row's trials: the one-sided p of contrast > 0."""
     rng = np.random.default_rng(seed)
+    samples = [np.sort(s) for s in samples]  # the p-value depends on the trials, not on their order
     observed = contrast(*[s.mean() for s in samples])
     draws = np.empty(BOOTSTRAP)
     for b in range(BOOTSTRAP):

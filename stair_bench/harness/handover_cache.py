@@ -20,6 +20,7 @@ import functools
 import hashlib
 import json
 import pathlib
+import platform
 import zipfile
 from typing import Any
 
@@ -33,9 +34,7 @@ CACHE_VERSION = 1
 @functools.cache
 def code_key() -> str:
     """A hash of what a hand-over is computed from: source, assets, library versions, model."""
-    from importlib.metadata import version
-
-    import mujoco
+    from importlib.metadata import PackageNotFoundError, version
 
     from stair_bench.robot import menagerie_model_id
 
@@ -49,13 +48,23 @@ def code_key() -> str:
     for path in files:
         h.update(str(path.relative_to(path.parents[1])).encode())
         h.update(path.read_bytes())
-    for part in (mujoco.__version__, version("mink"), np.__version__, menagerie_model_id()):
+
+    def installed(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return "absent"
+
+    # the libraries the plan's physics, IK (mink's QP through qpsolvers/daqp), rotations and
+    # seeding go through, and the machine (float results may differ across architectures)
+    libraries = [installed(n) for n in ("mujoco", "mink", "numpy", "scipy", "qpsolvers", "daqp", "gymnasium")]
+    for part in (*libraries, menagerie_model_id(), platform.machine(), platform.python_version()):
         h.update(part.encode())
     return h.hexdigest()[:16]
 
 
 def entry_path(task: str, seed: int, m: float) -> pathlib.Path:
-    return cache_dir() / "handovers" / code_key() / task / f"{seed}-m{float(m):g}.npz"
+    return cache_dir() / "handovers" / code_key() / task / f"{seed}-m{float(m)!r}.npz"  # repr: m exactly
 
 
 def load(task: str, seed: int, m: float) -> tuple[np.ndarray | None, dict[str, Any]] | None:
@@ -70,6 +79,10 @@ def load(task: str, seed: int, m: float) -> tuple[np.ndarray | None, dict[str, A
             state = f["state"] if "state" in f.files else None
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):  # JSONDecodeError is a ValueError
         return None  # a torn or damaged entry: computed again
+    if not isinstance(record, dict) or (state is None and "handover_failed" not in record):
+        return None
+    if "m" in record:
+        record["m"] = m  # as the caller gave it (int or float), whoever wrote the entry
     return state, record
 
 

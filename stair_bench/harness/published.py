@@ -13,19 +13,28 @@ report says which cells are published.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 from stair_bench.errors import ConfigError
 
 ROWS_FORMAT = 1
+LEVELS = ("easy", "middle", "hard")
+MAX_TRIALS = 1_000_000  # per task (and m): more is a damaged file, not a study
+
+
+def _m_key(m: float) -> str:
+    """An offset as a key, exactly: "2" for 2 and 2.0, "0.5" for 0.5."""
+    m = float(m)
+    return str(int(m)) if m.is_integer() else repr(m)
 
 
 def _counts(trials: list[dict], by_m: bool) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for t in trials:
         row = out.setdefault(t["task"], {"level": t["level"], **({"m": {}} if by_m else {"k": 0, "n": 0})})
-        cell = row["m"].setdefault(f"{t['m']:g}", [0, 0]) if by_m else None
+        cell = row["m"].setdefault(_m_key(t["m"]), [0, 0]) if by_m else None
         if by_m:
             cell[0] += bool(t["success"])
             cell[1] += 1
@@ -53,9 +62,11 @@ def _count(value: Any, where: str) -> tuple[int, int]:
         not isinstance(value, list | tuple)
         or len(value) != 2
         or not all(isinstance(x, int) and not isinstance(x, bool) for x in value)
-        or not 0 <= value[0] <= value[1]
+        or not 0 <= value[0] <= value[1] <= MAX_TRIALS
     ):
-        raise ConfigError(f"{where}: {json.dumps(value)} is not [successes, trials] with 0 <= successes <= trials")
+        raise ConfigError(
+            f"{where}: {json.dumps(value)} is not [successes, trials] with 0 <= successes <= trials <= {MAX_TRIALS:,}"
+        )
     return value[0], value[1]
 
 
@@ -71,7 +82,7 @@ def load_rows(path: str | Path) -> tuple[dict[str, dict], dict[str, dict]]:
         doc = json.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such published-rows file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise ConfigError(f"{path}: not a published-rows file ({e}); write one with `stair-bench report`") from None
     if not isinstance(doc, dict) or doc.get("format") != ROWS_FORMAT or not isinstance(doc.get("rows"), list):
         raise ConfigError(f"{path}: not a published-rows file (format {ROWS_FORMAT}, as `report` writes rows.json)")
@@ -86,13 +97,19 @@ def load_rows(path: str | Path) -> tuple[dict[str, dict], dict[str, dict]]:
                 raise TypeError("protocol must be full or recovery, tasks a mapping")
             trials: list[dict] = []
             for task, t in tasks.items():
+                if t["level"] not in LEVELS:
+                    raise ConfigError(f"{where}, {task}: level {json.dumps(t['level'])} is not one of {list(LEVELS)}")
                 if protocol == "full":
                     trials += _trials(task, t["level"], *_count([t["k"], t["n"]], f"{where}, {task}"), {})
-                else:
-                    for m, kn in t["m"].items():
-                        mv = float(m)
-                        trials += _trials(task, t["level"], *_count(kn, f"{where}, {task}, m={m}"),
-                                          {"m": int(mv) if mv.is_integer() else mv})  # fmt: skip
+                    continue
+                seen: set[str] = set()
+                for m, kn in t["m"].items():
+                    mv = float(m)
+                    if not (math.isfinite(mv) and mv >= 0) or _m_key(mv) in seen:
+                        raise ConfigError(f"{where}, {task}: offset m={m!r} is negative, not finite or given twice")
+                    seen.add(_m_key(mv))
+                    trials += _trials(task, t["level"], *_count(kn, f"{where}, {task}, m={m}"),
+                                      {"m": int(mv) if mv.is_integer() else mv})  # fmt: skip
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             if isinstance(e, ConfigError):
                 raise
@@ -106,5 +123,19 @@ def load_rows(path: str | Path) -> tuple[dict[str, dict], dict[str, dict]]:
 
 
 def merge(runs: dict[str, dict], published: dict[str, dict]) -> dict[str, dict]:
-    """The runs' cells, and each published cell the runs do not have."""
+    """The runs' cells, and each published cell the runs do not have. A cell is taken whole:
+    a run cell of one task replaces a published cell of six (rows are compared whole)."""
     return {**{k: v for k, v in published.items() if k not in runs}, **runs}
+
+
+def load_all(paths: tuple[str | Path, ...]) -> tuple[dict[str, dict], dict[str, dict]]:
+    """(full, recovery) cells of several published-rows files; a cell in two is an error."""
+    full: dict[str, dict] = {}
+    recovery: dict[str, dict] = {}
+    for path in paths:
+        for group, new in zip((full, recovery), load_rows(path), strict=True):
+            twice = sorted(set(group) & set(new))
+            if twice:
+                raise ConfigError(f"{path}: {twice[0]} is also in an earlier --with file; give each cell once")
+            group.update(new)
+    return full, recovery

@@ -453,13 +453,9 @@ def report(
     out = Path(out) if out else runs_dir / "report"
     if not runs_dir.is_dir():
         raise ConfigError(f"{runs_dir}: not a folder of runs; pass the --out of `stair-bench run` (e.g. runs)")
-    from stair_bench.harness.published import load_rows, merge, rows_record
+    from stair_bench.harness.published import load_all, merge, rows_record
 
-    given_full: dict[str, dict] = {}
-    given_recovery: dict[str, dict] = {}
-    for path in published:
-        full_rows, recovery_rows = load_rows(path)
-        given_full, given_recovery = merge(full_rows, given_full), merge(recovery_rows, given_recovery)
+    given_full, given_recovery = load_all(tuple(published))
     recovery = collect(runs_dir, "results_recovery.json", required=False)
     cells = collect(runs_dir, required=not (recovery or given_full or given_recovery))
     cells, recovery = merge(cells, given_full), merge(recovery, given_recovery)
