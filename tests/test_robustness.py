@@ -289,6 +289,8 @@ GEN = ["generate", "--task", TASK, "--style", "fluent", "--episodes", "1", "--no
         (lambda t, f: ["train", "--policy", "bc", "--profile", "smoke-state", "--device", "tpu", "--out", str(t)],
          "--device must be auto, cpu, cuda or cuda:N"),
         (lambda t, f: ["report", str(f)], "not a folder of runs"),
+        (lambda t, f: ["report", str(f.parent), "--with", str(f)], "not a published-rows file"),
+        (lambda t, f: ["report", str(f.parent), "--with", str(t / "rows.json")], "no such published-rows file"),
         (lambda t, f: ["bench", "--generation", "--episodes", "0"], "--episodes and --workers must be >= 1"),
     ],
 )  # fmt: skip
