@@ -135,4 +135,8 @@ def test_report_draws_the_recovery_curves_beside_the_tables(tmp_path):
     path = report(tmp_path / "runs")
     text = path.read_text()
     assert "## Recovery" in text and "| scripted:scripted-fluent/fluent | 1 |" in text
+    done = json.loads((tmp_path / "runs" / "scripted-fluent" / "results_recovery.json").read_text())["trials"]
+    k = [sum(t["success"] for t in done if t["m"] == m) for m in (0, 1)]
+    line = next(x for x in text.splitlines() if x.startswith("| scripted:scripted-fluent/fluent | stack_bowls |"))
+    assert [c.split("(")[-1].rstrip(") ") for c in line.split("|")[3:5]] == [f"{k[0]}/1", f"{k[1]}/1"]  # per task
     assert (path.parent / "recovery.png").stat().st_size > 10_000

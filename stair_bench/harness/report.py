@@ -314,6 +314,17 @@ def recovery_section(cells: dict[str, dict], out: Path | None) -> list[str]:
             if m in by_m:
                 lines.append(f"| {key} | {m} | " + " | ".join(_fmt(by_m[m].get(c)) for c in cols) + " |")
     lines.append("")
+    tasks = list(dict.fromkeys(t for by_m in rates.values() for r in by_m.values() for t in r if t not in cols
+                               and t not in LEVELS))  # fmt: skip
+    if tasks:
+        lines += ["Per task:", "", "| row | task | " + " | ".join(f"m = {m}" for m in offsets) + " |",
+                  "|---|---|" + "---|" * len(offsets)]  # fmt: skip
+        for key, by_m in rates.items():
+            for task in tasks:
+                if any(task in by_m.get(m, {}) for m in offsets):
+                    lines.append(f"| {key} | {task} | " + " | ".join(_fmt(by_m.get(m, {}).get(task)) for m in offsets)
+                                 + " |")  # fmt: skip
+        lines.append("")
     if out is not None:
         plot_recovery(rates, out / "recovery.png")
         lines += ["![Recovery curves](recovery.png)", ""]
