@@ -129,3 +129,19 @@ def test_a_bootstrap_claim_does_not_depend_on_the_order_of_trials():
     for v in rows.values():
         random.Random(3).shuffle(v)
     assert next(c for c in claims(_cells(rows)) if c["claim"] == name) == first
+
+
+def test_the_report_prints_the_held_out_probe_beside_the_training_one(tmp_path):
+    import json
+
+    from stair_bench.harness.report import feature_lines
+
+    row = {"spread": 0.4, "true_error": 0.002, "shuffled_error": 0.03, "predicted_error": 0.004, "match": 0.98}
+    for name, spread in (("probe.json", 0.4), ("probe_heldout.json", 0.5)):
+        result = {"tasks": {"stack_bowls": {**row, "spread": spread}},
+                  "snapshots": {"stage1": {"tasks": {"stack_bowls": row}}}}  # fmt: skip
+        (tmp_path / name).write_text(json.dumps(result))
+    lines = feature_lines({"stair_state/fluent": {"encoder": "clip:state", "runs": [str(tmp_path)]}})
+    by_phase = {x.split("|")[2].strip(): x for x in lines[2:]}
+    assert set(by_phase) == {"final", "stage1", "final (held out)", "stage1 (held out)"}
+    assert "| 0.500 |" in by_phase["final (held out)"] and "| 30.0 |" in by_phase["final"]

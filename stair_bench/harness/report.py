@@ -274,12 +274,18 @@ def feature_lines(named: dict[str, dict]) -> list[str]:
         if not any(tag in (c.get("encoder") or "") for tag in ("video:", "clip:")):
             continue
         for run in c["runs"]:
-            path = Path(run) / "probe.json"
-            if not path.exists():
+            paths = [p for p in (Path(run) / "probe.json", Path(run) / "probe_heldout.json") if p.exists()]
+            if not paths:
                 out.append(f"| {name} | not probed: `stair-bench probe {run} --save` |" + " |" * len(FEATURE_KEYS))
                 continue
-            result = json.loads(path.read_text())
-            phases = [("final", result["tasks"])] + [(k, v["tasks"]) for k, v in result.get("snapshots", {}).items()]
+            phases = []
+            for path in paths:  # training demos, then held-out ones (`probe --demos DIR --save`)
+                result = json.loads(path.read_text())
+                where = " (held out)" if path.name == "probe_heldout.json" else ""
+                tasks = "/".join(result["tasks"]) if len(c["runs"]) > 1 else ""
+                label = f"{tasks}: " if tasks else ""
+                phases += [(f"{label}final{where}", result["tasks"])]
+                phases += [(f"{label}{k}{where}", v["tasks"]) for k, v in result.get("snapshots", {}).items()]
             for phase, rows in phases:
                 cells = []
                 for k in FEATURE_KEYS:
@@ -531,7 +537,7 @@ def report(
         feature = feature_lines(named)
         if feature:
             lines += [
-                "### STAIR's dynamic feature (`stair-bench probe`, training demos)",
+                "### STAIR's dynamic feature (`stair-bench probe`: training demos, and held-out ones where probed)",
                 "",
                 "Means over tasks. spread: mean cosine between different frames' conditions (near 1: "
                 "collapsed); true / shuffled / predicted: open-loop chunk error (mrad) under the frame's own "
