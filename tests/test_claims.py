@@ -145,3 +145,11 @@ def test_the_report_prints_the_held_out_probe_beside_the_training_one(tmp_path):
     by_phase = {x.split("|")[2].strip(): x for x in lines[2:]}
     assert set(by_phase) == {"final", "stage1", "final (held out)", "stage1 (held out)"}
     assert "| 0.500 |" in by_phase["final (held out)"] and "| 30.0 |" in by_phase["final"]
+
+
+def test_a_smaller_loss_on_hard_tasks_is_not_a_larger_gain():
+    rows = {"baseline/deliberate": _trials(0, 100, "hard") + _trials(24, 100, "easy"),
+            "baseline/fluent": _trials(9, 100, "hard") + _trials(53, 100, "easy")}  # fmt: skip
+    got = next(c for c in claims(_cells(rows)) if c["claim"].startswith("deliberate gain larger"))
+    assert got["p"] < 0.05 and got["verdict"].startswith("not supported")
+    assert "hard -0.09, easy -0.29" in got["a"]

@@ -6,7 +6,9 @@ differences (the deliberate gain on hard against easy tasks; the recovery drop f
 by a bootstrap over trials (10,000 resamples, fixed seed). Verdicts at alpha = 0.05:
 *supported* (the claim's direction), *contradicted* (the opposite direction, tested the same
 way), or *not separable at this scale*, with the trials per row a two-proportion test would need
-for 80% power at the observed rates.
+for 80% power at the observed rates. The hard-vs-easy contrast is *not supported* where it
+holds only as a smaller loss (deliberate trailing fluent on hard tasks too): the paper claims
+a gain.
 """
 
 from __future__ import annotations
@@ -105,7 +107,12 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
             if all(len(p) for p in parts):
                 name = "deliberate gain larger on hard than on easy tasks"
                 gain = lambda dh, fh, de, fe: (dh - fh) - (de - fe)  # noqa: E731
-                out.append({"profile": profile, **bootstrap_claim(name, parts, gain)})
+                row = bootstrap_claim(name, parts, gain)
+                hard, easy = parts[0].mean() - parts[1].mean(), parts[2].mean() - parts[3].mean()
+                row["a"] = f"{row['a']} (hard {hard:+.2f}, easy {easy:+.2f})"
+                if row["verdict"] == "supported" and hard <= 0:  # a smaller loss is not a larger gain
+                    row["verdict"] = "not supported: deliberate gains nothing on hard tasks (a smaller loss only)"
+                out.append({"profile": profile, **row})
     for profile in sorted({k.split(":", 1)[0] for k in recovery or {}}):
         rows = {k.split(":", 1)[1]: c["trials"] for k, c in (recovery or {}).items() if k.startswith(profile + ":")}
         for policy in sorted({r.split("/")[0] for r in rows}):
