@@ -153,3 +153,11 @@ def test_a_smaller_loss_on_hard_tasks_is_not_a_larger_gain():
     got = next(c for c in claims(_cells(rows)) if c["claim"].startswith("deliberate gain larger"))
     assert got["p"] < 0.05 and got["verdict"].startswith("not supported")
     assert "hard -0.09, easy -0.29" in got["a"]
+
+
+def test_a_smaller_recovery_drop_from_a_floor_is_not_robustness():
+    rec = {"baseline/deliberate": _trials(23, 120, m=0) + _trials(18, 120, m=2),
+           "baseline/fluent": _trials(80, 120, m=0) + _trials(40, 120, m=2)}  # fmt: skip
+    got = next(iter(claims({}, _cells(rec))))
+    assert got["p"] < 0.05 and got["verdict"].startswith("not supported")
+    assert "deliberate 0.19 to 0.15, fluent 0.67 to 0.33" in got["a"]

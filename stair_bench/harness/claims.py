@@ -8,7 +8,8 @@ by a bootstrap over trials (10,000 resamples, fixed seed). Verdicts at alpha = 0
 way), or *not separable at this scale*, with the trials per row a two-proportion test would need
 for 80% power at the observed rates. The hard-vs-easy contrast is *not supported* where it
 holds only as a smaller loss (deliberate trailing fluent on hard tasks too): the paper claims
-a gain.
+a gain. Likewise the recovery drop where the deliberate row is no higher at m = 2 (a floor
+falls less).
 """
 
 from __future__ import annotations
@@ -123,7 +124,12 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
             if all(len(p) for p in parts):
                 name = f"{policy}: deliberate loses less from m = 0 to m = 2 than fluent"
                 less = lambda d0, d2, f0, f2: (f0 - f2) - (d0 - d2)  # noqa: E731
-                out.append({"profile": profile, **bootstrap_claim(name, parts, less)})
+                row = bootstrap_claim(name, parts, less)
+                d0, d2, f0, f2 = (x.mean() for x in parts)
+                row["a"] = f"{row['a']} (deliberate {d0:.2f} to {d2:.2f}, fluent {f0:.2f} to {f2:.2f})"
+                if row["verdict"] == "supported" and d2 <= f2:  # a floor falls less, and is no more robust
+                    row["verdict"] = "not supported: a smaller drop from a lower start (deliberate not above at m = 2)"
+                out.append({"profile": profile, **row})
     return out
 
 
