@@ -8,8 +8,8 @@ after, for every row of a study.
 
 An entry is the MuJoCo integration state after the perturbation plus what the trial records of
 it. Its key covers everything that could change that state: the platform's, the tasks', the
-demonstrators' and the protocol's source, the platform's assets, the MuJoCo, mink and numpy
-versions and the Menagerie model. Any edit to the code therefore
+demonstrators' and the protocol's source, the platform's assets, the versions of the libraries
+the plan runs through, the Menagerie model and the machine. Any edit to that code therefore
 starts a new cache (a miss costs compute, never a wrong start). A damaged or unreadable entry
 is recomputed and rewritten.
 """

@@ -31,16 +31,18 @@ def _m_key(m: float) -> str:
 
 
 def _counts(trials: list[dict], by_m: bool) -> dict[str, Any]:
-    out: dict[str, Any] = {}
+    counts: dict[tuple, list[int]] = {}  # (task, level, m key or None) -> [successes, trials]
     for t in trials:
-        row = out.setdefault(t["task"], {"level": t["level"], **({"m": {}} if by_m else {"k": 0, "n": 0})})
-        cell = row["m"].setdefault(_m_key(t["m"]), [0, 0]) if by_m else None
+        kn = counts.setdefault((t["task"], t["level"], _m_key(t["m"]) if by_m else None), [0, 0])
+        kn[0] += bool(t["success"])
+        kn[1] += 1
+    out: dict[str, Any] = {}
+    for (task, level, m), (k, n) in counts.items():
+        row = out.setdefault(task, {"level": level, **({"m": {}} if by_m else {})})
         if by_m:
-            cell[0] += bool(t["success"])
-            cell[1] += 1
+            row["m"][m] = [k, n]
         else:
-            row["k"] += bool(t["success"])
-            row["n"] += 1
+            row.update(k=k, n=n)
     return out
 
 

@@ -320,8 +320,7 @@ def recovery_section(cells: dict[str, dict], out: Path | None) -> list[str]:
             if m in by_m:
                 lines.append(f"| {key} | {m} | " + " | ".join(_fmt(by_m[m].get(c)) for c in cols) + " |")
     lines.append("")
-    tasks = list(dict.fromkeys(t for by_m in rates.values() for r in by_m.values() for t in r if t not in cols
-                               and t not in LEVELS))  # fmt: skip
+    tasks = list(dict.fromkeys(t for by_m in rates.values() for r in by_m.values() for t in r if t not in cols))
     if tasks:
         lines += ["Per task:", "", "| row | task | " + " | ".join(f"m = {m}" for m in offsets) + " |",
                   "|---|---|" + "---|" * len(offsets)]  # fmt: skip
