@@ -89,10 +89,31 @@ def test_deliberate_offset_episodes_come_in_off_target_then_recover():
     seed = offsets.index(True)
     d = demo("stack_lego", "deliberate", seed)
     assert d.offset and d.success
-    err = d.frames["pose_error"][d.frames["phase"].astype(bool)]
-    lateral = np.hypot(err[:, 0], err[:, 1])
+    lateral = _lateral_in_alignment(d)
     assert lateral.max() > 0.003  # came in a few mm off
     assert lateral[-1] < 0.0025  # and seated it
+
+
+def _lateral_in_alignment(d) -> np.ndarray:
+    err = d.frames["pose_error"][d.frames["phase"].astype(bool)]
+    return np.hypot(err[:, 0], err[:, 1])
+
+
+def test_deliberate_corrections_answer_an_error_the_state_shows():
+    """The offset is already there when the alignment starts (the carry ended off target), and
+    from then on the held object never moves away from the best alignment it has had by more
+    than a fraction of it: no side-step whose cause the state does not show. A policy trained
+    on motions away from an aligned pose in random directions hunts around the target."""
+    offsets = [get_style("deliberate").episode(np.random.default_rng([s, 7])).offset for s in range(10)]
+    for seed in (offsets.index(True), offsets.index(False)):
+        d = demo("stack_lego", "deliberate", seed)
+        lateral = _lateral_in_alignment(d)
+        away = float((lateral - np.minimum.accumulate(lateral)).max())
+        if d.offset:
+            assert lateral[0] > 0.003, f"seed {seed}: the offset should show at the start ({lateral[0] * 1e3:.1f} mm)"
+            assert away < 0.4 * lateral[0], f"seed {seed}: moved {away * 1e3:.1f} mm away from its best alignment"
+        else:
+            assert away < 0.0015, f"seed {seed}: moved {away * 1e3:.1f} mm away from its best alignment"
 
 
 def test_unknown_style_is_a_clear_error():

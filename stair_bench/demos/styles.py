@@ -1,13 +1,21 @@
 """Demonstration styles (paper Sec. 3.1): one transform over any task's plan.
 
-Both styles keep the plan's transport segments as they are. They differ in the alignment:
+Both styles keep the plan's transport segments as they are, except where an offset episode's
+carry ends. They differ in the alignment:
 
 * fluent: an efficient expert. The final approach runs at transport pace and the insertion
   is one direct push at the plan's speed.
-* deliberate: stops above the target and looks, comes in slowly in small corrective steps,
-  pauses at contact, and pushes or turns at `align_scale` of the plan's speed; in a fraction
-  of episodes (`offset_prob`) it first comes in with a mild offset in position and angle,
-  sees it, and recovers.
+* deliberate: stops above the target and looks, comes in slowly in steps, pauses at contact,
+  and pushes or turns at `align_scale` of the plan's speed. In a fraction of episodes
+  (`offset_prob`) the carry ends with a mild offset in position and angle, as a teleoperator's
+  coarse transport does; the alignment starts from there, comes in, sees the offset, backs off,
+  moves over and comes in again.
+
+Every alignment motion goes toward the target as the simulator state shows it: the offset is
+already there when the alignment starts, so a policy that sees the state sees why each
+correction is made. (The style of sessions 9-10 made its offsets and small side-steps in
+random directions from an aligned pose instead; state policies trained on it hunted around
+the target. Its rows are published as `deliberate_random`; it runs at commit b03c35f.)
 
 A style never changes where a plan ends up, only how it gets there, so success stays with
 the plan and the alignment fraction is what the style changes.
@@ -32,10 +40,9 @@ class Style:
     approach_speed: float  # [m/s] of the final approach to the insertion start
     hover: float = 0.0  # [m] the approach first stops this far further out, and looks
     look_pause: float = 0.0  # [s] paused there
-    steps_in: int = 1  # the push is made in this many steps...
+    steps_in: int = 1  # the approach stops once on the way and the push is made in this many steps...
     step_pause: float = 0.0  # [s] ...with this pause after each (at contact once touching)
-    correction: float = 0.0  # [m] lateral size of the corrective motions between steps
-    offset_prob: float = 0.0  # fraction of episodes that first come in offset, then recover
+    offset_prob: float = 0.0  # fraction of episodes whose carry ends offset, then recover
     offset_m: tuple[float, float] = (0.0, 0.0)  # bounds of that offset [m] (1-2 capture ranges)
     offset_deg: tuple[float, float] = (0.0, 0.0)  # and of its angle [deg]
     release_pause: float = RELEASE_PAUSE
@@ -54,7 +61,6 @@ DELIBERATE = Style(
     look_pause=0.45,
     steps_in=4,
     step_pause=0.3,
-    correction=0.0012,
     offset_prob=0.5,
     offset_m=(0.004, 0.012),
     offset_deg=(3.0, 6.0),
@@ -81,12 +87,16 @@ class StyledEpisode:
 
     def __init__(self, style: Style, rng: np.random.Generator, offset: bool) -> None:
         self.style, self.rng, self.offset = style, rng, offset
-        self._offset_done = False
+        self._error: tuple[np.ndarray, np.ndarray] | None = None  # (shift, turn) the carry ended with
+        self._recovered = False  # the offset approach has been made
 
     def apply(self, seg: Segment) -> Iterator[Segment]:
         st = self.style
         if seg.phase != "alignment":
-            yield seg
+            if seg.insertion is not None and self.offset and self._error is None:
+                yield self._carry_off(seg)
+            else:
+                yield seg
             return
         if seg.insertion is None:  # a release, a turn of the key: slower, and a look after
             if seg.name == "release":
@@ -99,42 +109,59 @@ class StyledEpisode:
         else:
             yield from self._push(seg)
 
+    def _carry_off(self, seg: Segment) -> Segment:
+        """The carry to the first insertion, ended off target: along the fit's tightest
+        direction by one to two capture ranges, and turned (about the fit's angular axis where
+        it has one)."""
+        st, ins = self.style, seg.insertion
+        size = float(np.clip(self.rng.uniform(1.0, 2.0) * ins.clearance, *st.offset_m))
+        shift = size * self.rng.choice([-1.0, 1.0]) * np.asarray(ins.offset_dir, float)
+        angle = np.deg2rad(self.rng.uniform(*st.offset_deg)) * self.rng.choice([-1.0, 1.0])
+        axis = ins.angle_axis if ins.angle_axis is not None else _across(ins.approach, self.rng)
+        self._error = (shift, Rotation.from_rotvec(angle * np.asarray(axis)).as_matrix())
+        ((side, target),) = seg.targets.items()
+        return dataclasses.replace(seg, name="carry (off target)", targets={side: self._off(target)})
+
+    def _off(self, pose: np.ndarray) -> np.ndarray:
+        shift, turn = self._error
+        out = shifted(pose, shift)
+        out[:3, :3] = turn @ pose[:3, :3]
+        return out
+
     def _approach(self, seg: Segment) -> Iterator[Segment]:
-        """Stop `hover` further out and look; come in slowly, with a corrective motion on the
-        way. An offset episode comes in off target (along the fit's tightest direction, by one
-        to two capture ranges, and turned), stops, backs off a little, moves over and comes in
-        again."""
+        """Stop `hover` further out and look; come in slowly, stopping once on the way. After
+        an offset carry the first approach stays on the offset line, stops, backs off a
+        little, moves over and comes in again."""
         st, ins = self.style, seg.insertion
         ((side, target),) = seg.targets.items()
         back = -ins.approach
+        off = self._error is not None and not self._recovered
+        line = self._off(target) if off else target
         if st.hover:
             yield dataclasses.replace(
                 seg,
                 name="hover",
-                targets={side: shifted(target, st.hover * back)},
+                targets={side: shifted(line, st.hover * back)},
                 speed=TRANSPORT_SPEED / 2,
                 pause=st.look_pause,
             )
-            if st.correction:  # a small correction halfway down
-                way = shifted(target, st.hover / 2 * back + 2 * st.correction * _across(ins.approach, self.rng))
+            if st.steps_in > 1:  # a stop halfway down
                 yield dataclasses.replace(
-                    seg, name="correct", targets={side: way}, speed=st.approach_speed, pause=st.step_pause / 2
+                    seg,
+                    name="halfway",
+                    targets={side: shifted(line, st.hover / 2 * back)},
+                    speed=st.approach_speed,
+                    pause=st.step_pause / 2,
                 )
-        if self.offset and not self._offset_done:
-            self._offset_done = True
-            size = float(np.clip(self.rng.uniform(1.0, 2.0) * ins.clearance, *st.offset_m))
-            direction = self.rng.choice([-1.0, 1.0]) * np.asarray(ins.offset_dir, float)
-            wrong = shifted(target, size * direction)
-            angle = np.deg2rad(self.rng.uniform(*st.offset_deg)) * self.rng.choice([-1.0, 1.0])
-            axis = ins.angle_axis if ins.angle_axis is not None else _across(ins.approach, self.rng)
-            wrong[:3, :3] = Rotation.from_rotvec(angle * np.asarray(axis)).as_matrix() @ target[:3, :3]
+        if off:
+            self._recovered = True
             yield dataclasses.replace(
-                seg, name="approach offset", targets={side: wrong}, speed=st.approach_speed, pause=st.look_pause
+                seg, name="approach offset", targets={side: line}, speed=st.approach_speed, pause=st.look_pause
             )
             yield dataclasses.replace(
                 seg,
                 name="back off",
-                targets={side: shifted(wrong, st.hover / 3 * back)},
+                targets={side: shifted(line, st.hover / 3 * back)},
                 speed=st.approach_speed,
                 pause=st.step_pause / 2,
             )
@@ -148,9 +175,9 @@ class StyledEpisode:
         yield dataclasses.replace(seg, speed=st.approach_speed, pause=max(st.look_pause, seg.pause))
 
     def _push(self, seg: Segment) -> Iterator[Segment]:
-        """The push in `steps_in` steps; between them a small lateral correction that the
-        next step takes back (the object is tracked, so what it ends on is the plan's)."""
-        st, ins = self.style, seg.insertion
+        """The push in `steps_in` steps along its line, pausing after each (the object is
+        tracked, so each step also takes up what the last left of the error)."""
+        st = self.style
         ((side, end),) = seg.targets.items()
         speed = seg.speed * st.align_scale
         if st.steps_in <= 1:
@@ -160,9 +187,6 @@ class StyledEpisode:
         for k in range(1, st.steps_in + 1):
             way = end.copy()
             way[:3, 3] = start[:3, 3] + k / st.steps_in * (end[:3, 3] - start[:3, 3])
-            if k < st.steps_in and st.correction:
-                size = min(st.correction, 0.5 * ins.clearance)  # never more than the fit allows
-                way[:3, 3] += self.rng.uniform(0.3, 1.0) * size * _across(ins.approach, self.rng)
             yield dataclasses.replace(
                 seg, name=f"{seg.name} {k}/{st.steps_in}", targets={side: way}, speed=speed, pause=st.step_pause
             )

@@ -82,7 +82,7 @@ class Segment:
     track: Grip | None = None  # correct the arm on this held object's pose, not its TCP's
     axis: np.ndarray | None = None  # approach axis of a push (see TcpServo.track)
     smooth: bool = True  # ease in and out (free motion); False: constant speed (pushes)
-    insertion: Insertion | None = None  # the alignment segments' target, for styles
+    insertion: Insertion | None = None  # the insertion an alignment segment (or the carry to it) serves, for styles
     origin: np.ndarray | None = None  # (4, 4) where a push starts, for styles that split it
 
 
@@ -181,9 +181,8 @@ def insert(
     held = dataclasses.replace(ins.grip, tcp_in_object=achieved)
     before = ins.start_distance if entry is None else min(entry + ENTRY_MARGIN, ins.start_distance)
     g = target()
-    yield Segment(
-        "carry", "transport", {side: shifted(g, -ins.start_distance * ins.approach + [0, 0, above]) @ achieved}
-    )
+    carry = {side: shifted(g, -ins.start_distance * ins.approach + [0, 0, above]) @ achieved}
+    yield Segment("carry", "transport", carry, insertion=ins)  # its insertion: where a style may end it off target
     g = target()
     near = shifted(g, -before * ins.approach) @ achieved
     yield Segment("approach", "alignment", {side: near}, speed=ALIGN_SPEED, pause=settle, track=held, insertion=ins)
