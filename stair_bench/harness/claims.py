@@ -36,6 +36,10 @@ RATE_CLAIMS = [
     ("STAIR (state clip) / deliberate > baseline / deliberate", "stair_state/deliberate", "baseline/deliberate"),
     ("bc: deliberate > fluent (Table 1)", "bc/deliberate", "bc/fluent"),
     ("bc: resample > fluent (Table 1)", "bc_resample/fluent", "bc/fluent"),
+    # not the paper's: the benchmark's own question, what kind of correction teaches. Published rows
+    # of the deliberate style before 1aece1c, whose offsets and side-steps went in random directions
+    ("deliberate (random side-steps) > fluent (baseline)", "baseline/deliberate_random", "baseline/fluent"),
+    ("deliberate > deliberate with random side-steps (baseline)", "baseline/deliberate", "baseline/deliberate_random"),
 ]
 
 
