@@ -38,7 +38,8 @@ from stair_bench.harness.rollout import drive, make_env, table
 
 RECOVERY_SEED_BASE = 1_500_000_000
 OFFSETS = (0, 1, 2, 3)
-#: mean alignment frames per trajectory of 30 deliberate demos per task (2026-12-16)
+#: mean alignment frames per trajectory of 30 deliberate demos per task (2026-12-16, the style
+#: before 1aece1c): a fixed figure, so that recovery rows measured before and after compare
 DELIBERATE_ALIGNMENT_FRAMES = {
     "stack_bowls": 264,
     "stack_lego": 218,
