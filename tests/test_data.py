@@ -15,10 +15,10 @@ import pytest
 
 from stair_bench.cli import main
 from stair_bench.data.dataset import DemoDataset
-from stair_bench.data.reader import DemoFile
+from stair_bench.data.reader import DemoFile, check_header
 from stair_bench.data.stats import file_stats
 from stair_bench.data.store import SCHEMA, DatasetError, parts_dir
-from stair_bench.demos.generate import generate
+from stair_bench.demos.generate import generate, generator_header
 
 TASK = "stack_bowls"  # the quickest scripted demo (~1.5 s state-only)
 
@@ -299,3 +299,16 @@ def test_video_of_a_recorded_demo(image_file, tmp_path):
     assert len(frames) == n
     assert frames[0].shape[1] > 3 * frames[0].shape[0] * 0.9  # three views side by side
     assert main(["video", str(image_file), "--demo", "5", str(tmp_path / "x.mp4")]) == 2
+
+
+def test_a_file_from_another_demonstrator_version_is_refused_with_the_reason(tmp_path):
+    """Style fields can stay the same while what a demo records changes (the deliberate
+    style's offsets moved to the carry): the version in the header tells such files apart."""
+    header = generator_header("stack_bowls", "deliberate", images=False)
+    assert header["config"]["demonstrator"] >= 2
+    old = {**header, "config": {k: v for k, v in header["config"].items() if k != "demonstrator"}}
+    path = tmp_path / "deliberate.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in old.items()})
+    with h5py.File(path, "r") as f, pytest.raises(DatasetError, match=r"older demonstrator.*DEMONSTRATOR_VERSION"):
+        check_header(f, path, header)

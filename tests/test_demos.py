@@ -100,20 +100,29 @@ def _lateral_in_alignment(d) -> np.ndarray:
 
 
 def test_deliberate_corrections_answer_an_error_the_state_shows():
-    """The offset is already there when the alignment starts (the carry ended off target), and
-    from then on the held object never moves away from the best alignment it has had by more
-    than a fraction of it: no side-step whose cause the state does not show. A policy trained
-    on motions away from an aligned pose in random directions hunts around the target."""
+    """From the first look on, the held object never moves away from the best alignment it
+    has had by more than the tracking servo's own noise (~1 mm), in position or angle: no
+    side-step whose cause the state does not show. In an offset episode the offset is already
+    there when the look starts (the carry ended off target). The style before 1aece1c, whose
+    offsets and side-steps went in random directions from an aligned pose, fails both: state
+    policies trained on it hunted around the target."""
     offsets = [get_style("deliberate").episode(np.random.default_rng([s, 7])).offset for s in range(10)]
-    for seed in (offsets.index(True), offsets.index(False)):
-        d = demo("stack_lego", "deliberate", seed)
-        lateral = _lateral_in_alignment(d)
+    for offset in (True, False):
+        seed = offsets.index(offset)
+        trace: list = []
+        d = record("stack_lego", get_style("deliberate"), seed, images=False, trace=trace)
+        assert d.success and d.offset == offset
+        look = next(frame for frame, name, _ in trace if name == "hover")
+        err = d.frames["pose_error"][look:]
+        lateral, angle = np.hypot(err[:, 0], err[:, 1]), np.abs(err[:, 3])
         away = float((lateral - np.minimum.accumulate(lateral)).max())
-        if d.offset:
-            assert lateral[0] > 0.003, f"seed {seed}: the offset should show at the start ({lateral[0] * 1e3:.1f} mm)"
-            assert away < 0.4 * lateral[0], f"seed {seed}: moved {away * 1e3:.1f} mm away from its best alignment"
+        turned = float((angle - np.minimum.accumulate(angle)).max())
+        assert turned < 0.015, f"seed {seed}: turned {turned:.3f} rad away from its best alignment"
+        if offset:
+            assert lateral[0] > 0.003, f"seed {seed}: the offset should show at the look ({lateral[0] * 1e3:.1f} mm)"
+            assert away < 0.3 * lateral[0], f"seed {seed}: moved {away * 1e3:.1f} mm away from its best alignment"
         else:
-            assert away < 0.0015, f"seed {seed}: moved {away * 1e3:.1f} mm away from its best alignment"
+            assert away < 0.0018, f"seed {seed}: moved {away * 1e3:.1f} mm away from its best alignment"
 
 
 def test_unknown_style_is_a_clear_error():

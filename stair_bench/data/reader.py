@@ -86,6 +86,8 @@ def check_header(f: h5py.File, path: Path, header: dict[str, Any], fix: str | No
 HEADER_HINTS = {
     "config.camera_rig": " (its images come from another camera rig: the cameras or the room in"
     " assets/platform.toml changed since, or the file predates the record)",
+    "config.demonstrator": " (an older demonstrator: its demos are not what this version records,"
+    " see DEMONSTRATOR_VERSION in stair_bench/demos/demonstrator.py)",
 }
 
 

@@ -24,6 +24,10 @@ from stair_bench.robot import ARM_SIDES, CAMERAS
 from stair_bench.tasks.plan import HZ, Segment, travel
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step integrates: exact replay
+#: What a (task, style, seed) demonstration is, as a number: bumped whenever a change alters what
+#: one records (1: to 2026-12-18; 2: the deliberate style's offsets come from the carry). Files
+#: record it, so a file of another version is other data, refused rather than mixed in.
+DEMONSTRATOR_VERSION = 2
 SETTLE_AFTER_PLAN = 1.5  # [s] the plan done, how long to wait for success before calling it failed
 
 
@@ -39,7 +43,7 @@ class Demo:
     style: str
     seed: int
     success: bool
-    offset: bool  # a deliberate episode that first came in offset
+    offset: bool  # a deliberate episode whose carry ended off target
     frames: dict[str, np.ndarray]  # obs/<key>, actions, phase, key_conditions, key_moment, pose_error, states
     key_names: tuple[str, ...]
     final_state: np.ndarray
@@ -138,7 +142,7 @@ def record(
     rec.frame(obs)
     servo = TcpServo(env, ik=_shared_ik())
     servo.on_step = rec.step
-    episode = style.episode(np.random.default_rng([seed, 7]))
+    episode = style.episode(np.random.default_rng([seed, 7]), env.data)
     try:
         for seg in env.task.plan(env.data):
             for styled in episode.apply(seg):

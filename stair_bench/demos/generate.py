@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from stair_bench.data.store import DemoWriter
-from stair_bench.demos.demonstrator import Demo, record
+from stair_bench.demos.demonstrator import DEMONSTRATOR_VERSION, Demo, record
 from stair_bench.demos.styles import get_style
 from stair_bench.errors import StairBenchError
 from stair_bench.locks import exclusive
@@ -101,6 +101,7 @@ def generator_header(
             "max_attempts": MAX_ATTEMPTS,
             "seed_stride": SEED_STRIDE,
             "style": dataclasses.asdict(get_style(style)),
+            "demonstrator": DEMONSTRATOR_VERSION,
         },
     }
     if images and tuple(cameras) != CAMERAS:

@@ -56,7 +56,8 @@ def run_to_handover(env: StairBenchEnv, seed: int, style: str = "fluent") -> Han
     env.reset(seed=seed)
     servo = TcpServo(env, ik=_shared_ik())
     rng = np.random.default_rng([seed, 7])
-    fluent, episode = get_style("fluent").episode(rng), get_style(style).episode(np.random.default_rng([seed, 7]))
+    fluent = get_style("fluent").episode(rng)
+    episode = get_style(style).episode(np.random.default_rng([seed, 7]), env.data)
     plan = env.task.plan(env.data)
 
     def stop_on_end(action, result) -> None:

@@ -8,14 +8,16 @@ carry ends. They differ in the alignment:
 * deliberate: stops above the target and looks, comes in slowly in steps, pauses at contact,
   and pushes or turns at `align_scale` of the plan's speed. In a fraction of episodes
   (`offset_prob`) the carry ends with a mild offset in position and angle, as a teleoperator's
-  coarse transport does; the alignment starts from there, comes in, sees the offset, backs off,
-  moves over and comes in again.
+  coarse transport does; the alignment starts from there: it comes in on that line, stops
+  short of contact, moves back and over onto the target's line in one motion, and comes in
+  again.
 
-Every alignment motion goes toward the target as the simulator state shows it: the offset is
-already there when the alignment starts, so a policy that sees the state sees why each
-correction is made. (The style of sessions 9-10 made its offsets and small side-steps in
-random directions from an aligned pose instead; state policies trained on it hunted around
-the target. Its rows are published as `deliberate_random`; it runs at commit b03c35f.)
+No alignment motion moves away from the target: the offset is already there when the
+alignment starts (the offset line is read from where the carry left the object), so a policy
+that sees the state sees why each correction is made. The style of sessions 9-10 made its
+offsets and small side-steps in random directions from an aligned pose instead; state
+policies trained on it hunted around the target. Its rows are published as
+`deliberate_random`; it runs at commit b03c35f.
 
 A style never changes where a plan ends up, only how it gets there, so success stays with
 the plan and the alignment fraction is what the style changes.
@@ -26,10 +28,12 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterator
 
+import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from stair_bench.errors import UnknownNameError
+from stair_bench.geometry import body_pose
 from stair_bench.tasks.plan import RELEASE_PAUSE, TRANSPORT_SPEED, Segment, shifted
 
 
@@ -47,9 +51,10 @@ class Style:
     offset_deg: tuple[float, float] = (0.0, 0.0)  # and of its angle [deg]
     release_pause: float = RELEASE_PAUSE
 
-    def episode(self, rng: np.random.Generator) -> StyledEpisode:
-        """The style's choices for one episode (offset or not), drawn from `rng`."""
-        return StyledEpisode(self, rng, offset=bool(rng.random() < self.offset_prob))
+    def episode(self, rng: np.random.Generator, data: mujoco.MjData | None = None) -> StyledEpisode:
+        """The style's choices for one episode (offset or not), drawn from `rng`; `data` is
+        the simulation it runs in, read for where an offset carry actually ended."""
+        return StyledEpisode(self, rng, offset=bool(rng.random() < self.offset_prob), data=data)
 
 
 FLUENT = Style("fluent", align_scale=1.0, approach_speed=0.2, look_pause=0.15, release_pause=0.15)
@@ -85,8 +90,8 @@ def _across(axis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 class StyledEpisode:
     """Applies a style to one episode's plan, segment by segment."""
 
-    def __init__(self, style: Style, rng: np.random.Generator, offset: bool) -> None:
-        self.style, self.rng, self.offset = style, rng, offset
+    def __init__(self, style: Style, rng: np.random.Generator, offset: bool, data: mujoco.MjData | None = None) -> None:
+        self.style, self.rng, self.offset, self.data = style, rng, offset, data
         self._error: tuple[np.ndarray, np.ndarray] | None = None  # (shift, turn) the carry ended with
         self._recovered = False  # the offset approach has been made
 
@@ -120,7 +125,9 @@ class StyledEpisode:
         axis = ins.angle_axis if ins.angle_axis is not None else _across(ins.approach, self.rng)
         self._error = (shift, Rotation.from_rotvec(angle * np.asarray(axis)).as_matrix())
         ((side, target),) = seg.targets.items()
-        return dataclasses.replace(seg, name="carry (off target)", targets={side: self._off(target)})
+        # a pause for the arm to settle where it went: the alignment starts from where it stops
+        off = dataclasses.replace(seg, name="carry (off target)", targets={side: self._off(target)})
+        return dataclasses.replace(off, pause=max(seg.pause, st.step_pause))
 
     def _off(self, pose: np.ndarray) -> np.ndarray:
         shift, turn = self._error
@@ -128,15 +135,29 @@ class StyledEpisode:
         out[:3, :3] = turn @ pose[:3, :3]
         return out
 
+    def _arrived(self, seg: Segment, target: np.ndarray) -> np.ndarray:
+        """The TCP pose on the approach line through where the carry actually left the held
+        object: its goal moved across the approach (not along it) to where the object is now,
+        and turned as it is now. Read from the object, not the TCP, since the approach tracks
+        the object (a grasp that shifted in the carry would otherwise be a move)."""
+        if self.data is None:
+            raise ValueError("an offset episode needs the simulation it runs in: style.episode(rng, data)")
+        grip, approach = seg.track, seg.insertion.approach
+        goal = target @ np.linalg.inv(grip.tcp_in_object)
+        now = body_pose(self.data, self.data.model.body(grip.body).id)
+        across = now[:3, 3] - goal[:3, 3]
+        now[:3, 3] = goal[:3, 3] + across - (across @ approach) * approach
+        return now @ grip.tcp_in_object
+
     def _approach(self, seg: Segment) -> Iterator[Segment]:
         """Stop `hover` further out and look; come in slowly, stopping once on the way. After
-        an offset carry the first approach stays on the offset line, stops, backs off a
-        little, moves over and comes in again."""
+        an offset carry the first approach comes in on the line the carry ended on, stops
+        short of contact, and moves back and over onto the target's line in one motion."""
         st, ins = self.style, seg.insertion
         ((side, target),) = seg.targets.items()
         back = -ins.approach
         off = self._error is not None and not self._recovered
-        line = self._off(target) if off else target
+        line = self._arrived(seg, target) if off else target
         if st.hover:
             yield dataclasses.replace(
                 seg,
@@ -157,13 +178,6 @@ class StyledEpisode:
             self._recovered = True
             yield dataclasses.replace(
                 seg, name="approach offset", targets={side: line}, speed=st.approach_speed, pause=st.look_pause
-            )
-            yield dataclasses.replace(
-                seg,
-                name="back off",
-                targets={side: shifted(line, st.hover / 3 * back)},
-                speed=st.approach_speed,
-                pause=st.step_pause / 2,
             )
             yield dataclasses.replace(
                 seg,

@@ -4,7 +4,8 @@ A task's `plan(data)` is a generator of `Segment`s. It is resumed only after the
 segment has been executed, so every target is computed from the object poses of that moment
 (closed loop, as a teleoperator watching the scene would). The building blocks below (reach
 and grasp, carry, insert, release) are the shared vocabulary the six task plans are written
-in; a style (`styles.py`) rewrites the alignment segments of any plan.
+in; a style (`styles.py`) rewrites the alignment segments of any plan (and may end the carry
+to them off target).
 """
 
 from __future__ import annotations
