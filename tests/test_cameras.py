@@ -13,8 +13,6 @@ tasks' workspace; at the paper profile's 128 px each covers >= 6 px.
 
 from __future__ import annotations
 
-import json
-
 import h5py
 import mujoco
 import numpy as np
@@ -26,6 +24,7 @@ from stair_bench.data.schema import DatasetError
 from stair_bench.demos.generate import generator_header
 from stair_bench.footprint import footprint
 from stair_bench.tasks.registry import paper_tasks
+from tests.helpers import header_mismatch_file
 
 PAPER_TASKS = [t.name for t in paper_tasks()]
 SHORT = {("coin_into_safe", "held"), ("insert_pen_cap", "target")}  # see the module docstring
@@ -92,10 +91,7 @@ def test_camera_rig_id_follows_the_rig(monkeypatch):
 
 def test_a_file_from_another_camera_rig_is_refused_with_the_reason(tmp_path):
     header = generator_header("stack_bowls", "fluent", image_size=32)
-    old = {**header, "config": {k: v for k, v in header["config"].items() if k != "camera_rig"}}
-    path = tmp_path / "fluent.h5"
-    with h5py.File(path, "w") as f:
-        f.attrs.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in old.items()})
+    path = header_mismatch_file(tmp_path / "fluent.h5", header, "camera_rig")
     with h5py.File(path, "r") as f, pytest.raises(DatasetError, match=r"another camera rig.*platform\.toml"):
         check_header(f, path, header)
     assert generator_header("stack_bowls", "fluent", images=False)["config"].get("camera_rig") is None

@@ -161,3 +161,26 @@ def test_a_smaller_recovery_drop_from_a_floor_is_not_robustness():
     got = next(iter(claims({}, _cells(rec))))
     assert got["p"] < 0.05 and got["verdict"].startswith("not supported")
     assert "deliberate 0.19 to 0.15, fluent 0.67 to 0.33" in got["a"]
+
+
+def test_runs_of_the_old_deliberate_style_are_reported_apart_and_tested_against_the_new(tmp_path):
+    """A deliberate run whose demo files predate DEMONSTRATOR_VERSION 2 trained on the style with
+    random side-steps: it is its own cell (`deliberate_random`), never pooled with the new style,
+    and the contrasts are tested for both."""
+    import json
+
+    from stair_bench.harness.report import collect
+
+    runs = tmp_path / "runs"
+    for name, header in (("old", {"seed": 0}), ("new", {"seed": 0, "demonstrator": 2})):
+        _results(runs / name, "baseline", "deliberate", {"stack_bowls": 18, "open_lock": 12}, 20)
+        files = [{"task": "stack_bowls", "style": "deliberate", "config": header}]
+        (runs / name / "config.json").write_text(json.dumps({"data_files": files}))
+    _results(runs / "f", "baseline", "fluent", {"stack_bowls": 15, "open_lock": 2}, 20)
+    cells = collect(runs)
+    assert sorted(cells) == ["state:baseline/deliberate", "state:baseline/deliberate_random", "state:baseline/fluent"]
+    assert len(cells["state:baseline/deliberate"]["runs"]) == 1
+    got = {c["claim"] for c in claims(cells)}
+    assert {"deliberate gain larger on hard than on easy tasks",
+            "deliberate (random side-steps) gain larger on hard than on easy tasks",
+            "deliberate > deliberate with random side-steps (baseline)"} <= got  # fmt: skip

@@ -19,6 +19,7 @@ from stair_bench.data.reader import DemoFile, check_header
 from stair_bench.data.stats import file_stats
 from stair_bench.data.store import SCHEMA, DatasetError, parts_dir
 from stair_bench.demos.generate import generate, generator_header
+from tests.helpers import header_mismatch_file
 
 TASK = "stack_bowls"  # the quickest scripted demo (~1.5 s state-only)
 
@@ -306,9 +307,6 @@ def test_a_file_from_another_demonstrator_version_is_refused_with_the_reason(tmp
     style's offsets moved to the carry): the version in the header tells such files apart."""
     header = generator_header("stack_bowls", "deliberate", images=False)
     assert header["config"]["demonstrator"] >= 2
-    old = {**header, "config": {k: v for k, v in header["config"].items() if k != "demonstrator"}}
-    path = tmp_path / "deliberate.h5"
-    with h5py.File(path, "w") as f:
-        f.attrs.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in old.items()})
+    path = header_mismatch_file(tmp_path / "deliberate.h5", header, "demonstrator")
     with h5py.File(path, "r") as f, pytest.raises(DatasetError, match=r"older demonstrator.*DEMONSTRATOR_VERSION"):
         check_header(f, path, header)

@@ -14,6 +14,7 @@ falls less).
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -41,6 +42,8 @@ RATE_CLAIMS = [
     ("deliberate (random side-steps) > fluent (baseline)", "baseline/deliberate_random", "baseline/fluent"),
     ("deliberate > deliberate with random side-steps (baseline)", "baseline/deliberate", "baseline/deliberate_random"),
 ]
+#: the deliberate data conditions the contrasts are tested on, and how a claim names each
+DELIBERATE_DATA = {"deliberate": "deliberate", "deliberate_random": "deliberate (random side-steps)"}
 
 
 def _successes(trials: list[dict], levels: tuple[str, ...] | None = None) -> np.ndarray:
@@ -106,11 +109,13 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
         for name, a, b in RATE_CLAIMS:
             if a in rows and b in rows:
                 out.append({"profile": profile, **rate_claim(name, _successes(rows[a]), _successes(rows[b]))})
-        if "baseline/deliberate" in rows and "baseline/fluent" in rows:
-            d, f = rows["baseline/deliberate"], rows["baseline/fluent"]
+        for data, label in DELIBERATE_DATA.items():
+            if f"baseline/{data}" not in rows or "baseline/fluent" not in rows:
+                continue
+            d, f = rows[f"baseline/{data}"], rows["baseline/fluent"]
             parts = [_successes(x, (lv,)) for lv in ("hard", "easy") for x in (d, f)]
             if all(len(p) for p in parts):
-                name = "deliberate gain larger on hard than on easy tasks"
+                name = f"{label} gain larger on hard than on easy tasks"
                 gain = lambda dh, fh, de, fe: (dh - fh) - (de - fe)  # noqa: E731
                 row = bootstrap_claim(name, parts, gain)
                 hard, easy = parts[0].mean() - parts[1].mean(), parts[2].mean() - parts[3].mean()
@@ -120,13 +125,15 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
                 out.append({"profile": profile, **row})
     for profile in sorted({k.split(":", 1)[0] for k in recovery or {}}):
         rows = {k.split(":", 1)[1]: c["trials"] for k, c in (recovery or {}).items() if k.startswith(profile + ":")}
-        for policy in sorted({r.split("/")[0] for r in rows}):
-            d, f = rows.get(f"{policy}/deliberate"), rows.get(f"{policy}/fluent")
+        for policy, (data, label) in itertools.product(
+            sorted({r.split("/")[0] for r in rows}), DELIBERATE_DATA.items()
+        ):
+            d, f = rows.get(f"{policy}/{data}"), rows.get(f"{policy}/fluent")
             if not d or not f:
                 continue
             parts = [_successes([t for t in x if t["m"] == m]) for x in (d, f) for m in (0, 2)]
             if all(len(p) for p in parts):
-                name = f"{policy}: deliberate loses less from m = 0 to m = 2 than fluent"
+                name = f"{policy}: {label} loses less from m = 0 to m = 2 than fluent"
                 less = lambda d0, d2, f0, f2: (f0 - f2) - (d0 - d2)  # noqa: E731
                 row = bootstrap_claim(name, parts, less)
                 d0, d2, f0, f2 = (x.mean() for x in parts)

@@ -53,7 +53,7 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
         try:
             res = json.loads(path.read_text())
             check_results(res)
-            key = f"{res['profile']}:{res['policy']}/{res['data']}"
+            key = f"{res['profile']}:{res['policy']}/{data_label(res, path.parent)}"
             trials = res["trials"]
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
             reason = "not UTF-8 text" if isinstance(e, UnicodeDecodeError) else str(e)
@@ -70,6 +70,23 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
         cell["train_steps"].add(res.get("train_steps"))
         cell["encoder"] = res.get("encoder")
     return cells
+
+
+def data_label(res: dict[str, Any], run_dir: Path) -> str:
+    """A run's data condition as the report names it. A deliberate run whose demo files predate
+    DEMONSTRATOR_VERSION 2 (their headers do not record it) trained on the style with random
+    side-steps, published as `deliberate_random`: it must not pool with, or stand in for, the
+    style that `deliberate` now names."""
+    if res["data"] != "deliberate":
+        return res["data"]
+    try:
+        files = json.loads((run_dir / "config.json").read_text()).get("data_files") or []
+    except (OSError, ValueError, AttributeError):
+        return res["data"]
+    configs = [f.get("config") for f in files if isinstance(f, dict)]
+    if configs and all(isinstance(c, dict) and "demonstrator" not in c for c in configs):
+        return "deliberate_random"
+    return res["data"]
 
 
 #: What every results file and trial holds, and of which type (bool is not an int here).
