@@ -47,7 +47,7 @@ class Style:
     steps_in: int = 1  # the approach stops once on the way and the push is made in this many steps...
     step_pause: float = 0.0  # [s] ...with this pause after each (at contact once touching)
     offset_prob: float = 0.0  # fraction of episodes whose carry ends offset, then recover
-    offset_m: tuple[float, float] = (0.0, 0.0)  # bounds of that offset [m] (1-2 capture ranges)
+    offset_m: tuple[float, float] = (0.0, 0.0)  # [m] 1-2 capture ranges, kept within these bounds
     offset_deg: tuple[float, float] = (0.0, 0.0)  # and of its angle [deg]
     release_pause: float = RELEASE_PAUSE
 
