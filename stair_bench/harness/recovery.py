@@ -5,10 +5,11 @@ steps). A recovery trial isolates it: the task's scripted fluent plan carries th
 the hand-over (`demos/handover.py`), the object is moved physically by m capture ranges (and
 turned by up to m x half the angular tolerance), and the policy takes over for
 `recovery_horizon(task)` steps: twice the mean alignment length of the task's deliberate demos
-(measured with `stair-bench stats` on 30 seeds per task, README's demonstrations table). Once
-is not enough: a deliberate demonstrator redoing its approach from the hand-over takes about
-that long (open_lock: 321 steps against a mean of 283), so a shorter horizon would cut off the
-careful behaviour the protocol is there to reward.
+(measured with `stair-bench stats` on 30 seeds per task with the style before
+DEMONSTRATOR_VERSION 2, and kept fixed so that rows compare). Once was not enough for that
+style: redoing its approach from the hand-over it took up to 1.54x as long, and a shorter
+horizon would cut off the careful behaviour the protocol is there to reward. The current
+deliberate style finishes within 0.8-1.2x (README, the recovery protocol).
 
 Seeds are `RECOVERY_SEED_BASE + k`, disjoint from the generators' (< 10^8) and from the full
 protocol's (10^9 + k). Trial (seed, m) is a function of both alone: the hand-over of a seed
