@@ -16,8 +16,19 @@ FAST = ["stack_bowls", "stack_lego"]  # quickest scripted demos; the others run 
 
 
 @functools.cache
+def traced(task: str, style: str, seed: int):
+    """A demo and its trace of segments, recorded once per test session."""
+    trace: list = []
+    return record(task, get_style(style), seed, images=False, trace=trace), trace
+
+
 def demo(task: str, style: str, seed: int):
-    return record(task, get_style(style), seed, images=False)
+    return traced(task, style, seed)[0]
+
+
+def _offset_seeds(n: int) -> list[bool]:
+    """Which of seeds 0..n-1 are offset episodes of the deliberate style."""
+    return [get_style("deliberate").episode(np.random.default_rng([s, 7])).offset for s in range(n)]
 
 
 def _params(slow_seeds=(1,)):
@@ -84,7 +95,7 @@ def test_a_demo_is_a_function_of_task_style_and_seed():
 
 
 def test_deliberate_offset_episodes_come_in_off_target_then_recover():
-    offsets = [get_style("deliberate").episode(np.random.default_rng([s, 7])).offset for s in range(40)]
+    offsets = _offset_seeds(40)
     assert 10 < sum(offsets) < 30  # offset_prob 0.5
     seed = offsets.index(True)
     d = demo("stack_lego", "deliberate", seed)
@@ -106,11 +117,10 @@ def test_deliberate_corrections_answer_an_error_the_state_shows():
     there when the look starts (the carry ended off target). The style before 1aece1c, whose
     offsets and side-steps went in random directions from an aligned pose, fails both: state
     policies trained on it hunted around the target."""
-    offsets = [get_style("deliberate").episode(np.random.default_rng([s, 7])).offset for s in range(10)]
+    offsets = _offset_seeds(10)
     for offset in (True, False):
         seed = offsets.index(offset)
-        trace: list = []
-        d = record("stack_lego", get_style("deliberate"), seed, images=False, trace=trace)
+        d, trace = traced("stack_lego", "deliberate", seed)
         assert d.success and d.offset == offset
         look = next(frame for frame, name, _ in trace if name == "hover")
         err = d.frames["pose_error"][look:]

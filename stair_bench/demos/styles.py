@@ -92,13 +92,13 @@ class StyledEpisode:
 
     def __init__(self, style: Style, rng: np.random.Generator, offset: bool, data: mujoco.MjData | None = None) -> None:
         self.style, self.rng, self.offset, self.data = style, rng, offset, data
-        self._error: tuple[np.ndarray, np.ndarray] | None = None  # (shift, turn) the carry ended with
-        self._recovered = False  # the offset approach has been made
+        self._carried_off = False  # the carry ended off target...
+        self._recovered = False  # ...and the offset approach has been made
 
     def apply(self, seg: Segment) -> Iterator[Segment]:
         st = self.style
         if seg.phase != "alignment":
-            if seg.insertion is not None and self.offset and self._error is None:
+            if seg.insertion is not None and self.offset and not self._carried_off:
                 yield self._carry_off(seg)
             else:
                 yield seg
@@ -123,17 +123,14 @@ class StyledEpisode:
         shift = size * self.rng.choice([-1.0, 1.0]) * np.asarray(ins.offset_dir, float)
         angle = np.deg2rad(self.rng.uniform(*st.offset_deg)) * self.rng.choice([-1.0, 1.0])
         axis = ins.angle_axis if ins.angle_axis is not None else _across(ins.approach, self.rng)
-        self._error = (shift, Rotation.from_rotvec(angle * np.asarray(axis)).as_matrix())
+        self._carried_off = True
         ((side, target),) = seg.targets.items()
+        off = shifted(target, shift)
+        off[:3, :3] = Rotation.from_rotvec(angle * np.asarray(axis)).as_matrix() @ target[:3, :3]
         # a pause for the arm to settle where it went: the alignment starts from where it stops
-        off = dataclasses.replace(seg, name="carry (off target)", targets={side: self._off(target)})
-        return dataclasses.replace(off, pause=max(seg.pause, st.step_pause))
-
-    def _off(self, pose: np.ndarray) -> np.ndarray:
-        shift, turn = self._error
-        out = shifted(pose, shift)
-        out[:3, :3] = turn @ pose[:3, :3]
-        return out
+        return dataclasses.replace(
+            seg, name="carry (off target)", targets={side: off}, pause=max(seg.pause, st.step_pause)
+        )
 
     def _arrived(self, seg: Segment, target: np.ndarray) -> np.ndarray:
         """The TCP pose on the approach line through where the carry actually left the held
@@ -156,7 +153,7 @@ class StyledEpisode:
         st, ins = self.style, seg.insertion
         ((side, target),) = seg.targets.items()
         back = -ins.approach
-        off = self._error is not None and not self._recovered
+        off = self._carried_off and not self._recovered
         line = self._arrived(seg, target) if off else target
         if st.hover:
             yield dataclasses.replace(
