@@ -8,6 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from stair_bench.demos.styles import STYLES
 from stair_bench.errors import ConfigError, StairBenchError
 
 
@@ -171,9 +172,9 @@ def cmd_eval(args: argparse.Namespace) -> None:
         from stair_bench.harness.train import task_names
 
         style = args.checkpoint.removeprefix("scripted-")
-        if style not in ("fluent", "deliberate") or args.protocol != "recovery":
+        if style not in STYLES or args.protocol != "recovery":
             raise ConfigError(
-                "scripted reference rows are scripted-fluent or scripted-deliberate, with --protocol recovery"
+                f"scripted reference rows are scripted-<style> ({', '.join(STYLES)}), with --protocol recovery"
             )
         trials = 20 if args.trials is None else args.trials
         path = evaluate_scripted(style, task_names(args.tasks), trials, offsets, args.out, args.workers)
@@ -225,7 +226,7 @@ def _train_args(p: argparse.ArgumentParser) -> None:
 
     presets = ", ".join(sorted(f.stem for f in presets_dir().glob("*.toml")))
     p.add_argument("--policy", required=True, help=f"a preset in policies/ ({presets}) or a .toml path")
-    p.add_argument("--data", default="fluent", help="fluent or deliberate demonstrations")
+    p.add_argument("--data", default="fluent", help=f"the demonstrations' style: {', '.join(STYLES)}")
     p.add_argument("--tasks", nargs="+", help="task names (default: the six paper tasks)")
     p.add_argument("--profile", default="smoke", help="smoke, smoke-state, cpu, state or paper")
     p.add_argument("--out", help="runs folder (default: runs)")
@@ -307,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("generate", help="write scripted demonstrations to DIR/<task>/<style>.h5")
     p.add_argument("--task", default="all", help="a task name, or 'all' (the six paper tasks)")
-    p.add_argument("--style", required=True, help="fluent or deliberate")
+    p.add_argument("--style", required=True, help=", ".join(STYLES))
     p.add_argument("--episodes", type=int, default=10, help="successful demos per task")
     p.add_argument("--seed", type=int, default=0, help="demo i first tries env seed SEED + i")
     p.add_argument("--out", default="data", help="output folder DIR")

@@ -184,3 +184,31 @@ def test_runs_of_the_old_deliberate_style_are_reported_apart_and_tested_against_
     assert {"deliberate gain larger on hard than on easy tasks",
             "deliberate (random side-steps) gain larger on hard than on easy tasks",
             "deliberate > deliberate with random side-steps (baseline)"} <= got  # fmt: skip
+
+
+def test_the_deliberate_ablations_are_tested_against_deliberate_and_fluent():
+    """The ablation styles' rows (demos/styles.py) give the benchmark's own claims: which part
+    of deliberate data teaches. Each is tested in its stated direction and against fluent."""
+    rows = {
+        "baseline/fluent": _trials(20, 60),
+        "baseline/deliberate": _trials(10, 60),
+        "baseline/deliberate_no_offset": _trials(30, 60),
+        "baseline/deliberate_no_pause": _trials(11, 60),
+    }
+    got = {c["claim"]: c for c in claims(_cells(rows))}
+    assert got["deliberate > deliberate without offset carries (baseline)"]["verdict"] == "contradicted"
+    assert got["deliberate without pauses > deliberate (baseline)"]["verdict"] == "not separable at this scale"
+    assert got["deliberate without offset carries > fluent (baseline)"]["verdict"] == "supported"
+    assert got["deliberate without pauses > fluent (baseline)"]["verdict"] == "contradicted"
+
+
+def test_rows_evaluated_on_different_tasks_are_compared_on_the_tasks_they_share():
+    """A row of one task against a row of two: the claim counts the shared task only, and says so."""
+
+    def row(wins: dict[str, int]) -> list[dict]:
+        return [{"success": i < k, "level": "easy", "task": t} for t, k in wins.items() for i in range(20)]
+
+    got = claims(_cells({"baseline/deliberate": row({"a": 5}), "baseline/fluent": row({"a": 5, "b": 20})}))
+    rate = next(c for c in got if c["claim"].startswith("deliberate > fluent (baseline)"))
+    assert rate["claim"] == "deliberate > fluent (baseline) [on a]"
+    assert (rate["a"], rate["b"]) == ("5/20", "5/20") and rate["verdict"] == "not separable at this scale"

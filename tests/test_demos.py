@@ -135,8 +135,33 @@ def test_deliberate_corrections_answer_an_error_the_state_shows():
             assert away < 0.0018, f"seed {seed}: moved {away * 1e3:.1f} mm away from its best alignment"
 
 
+def _still_frames(d) -> int:
+    """Alignment frames in which the held object moves less than 0.05 mm: the style's dwell."""
+    err = d.frames["pose_error"][d.frames["phase"].astype(bool), :3]
+    return int((np.linalg.norm(np.diff(err, axis=0), axis=1) < 5e-5).sum())
+
+
+def test_the_ablation_styles_each_drop_one_part_of_deliberate():
+    """`deliberate_no_offset` is deliberate without its offset carries (an offset seed comes in
+    on target and makes no recovery); `deliberate_no_pause` keeps the offset and the recovery and
+    dwells nowhere. Both stay slow, and both finish the task."""
+    seed = _offset_seeds(10).index(True)
+    full = demo("stack_lego", "deliberate", seed)
+    fluent = demo("stack_lego", "fluent", seed)
+    names = lambda tr: {name for _, name, _ in tr}  # noqa: E731
+    no_offset, trace_o = traced("stack_lego", "deliberate_no_offset", seed)
+    assert no_offset.success and not no_offset.offset
+    assert {"carry (off target)", "approach offset", "recover"} & names(trace_o) == set()
+    assert _lateral_in_alignment(no_offset).max() < 0.003  # never came in off target
+    no_pause, trace_p = traced("stack_lego", "deliberate_no_pause", seed)
+    assert no_pause.success and no_pause.offset and "recover" in names(trace_p)
+    assert _still_frames(no_pause) < 0.25 * _still_frames(full), (_still_frames(no_pause), _still_frames(full))
+    for d in (no_offset, no_pause):
+        assert d.frames["phase"].sum() > 2 * fluent.frames["phase"].sum()
+
+
 def test_unknown_style_is_a_clear_error():
     from stair_bench.errors import UnknownNameError
 
-    with pytest.raises(UnknownNameError, match="Valid styles: deliberate, fluent"):
+    with pytest.raises(UnknownNameError, match=r"Valid styles: deliberate, .*fluent"):
         get_style("fluid")

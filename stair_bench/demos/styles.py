@@ -11,6 +11,9 @@ carry ends. They differ in the alignment:
   coarse transport does; the alignment starts from there: it comes in on that line, stops
   short of contact, moves back and over onto the target's line in one motion, and comes in
   again.
+* deliberate_no_offset, deliberate_no_pause: the deliberate style without its offset carries
+  (so without recoveries), or without any of its pauses: ablations that tell which part of
+  deliberate data a policy learns from.
 
 No alignment motion moves away from the target: the offset is already there when the
 alignment starts (the offset line is read from where the carry left the object), so a policy
@@ -71,7 +74,16 @@ DELIBERATE = Style(
     offset_deg=(3.0, 6.0),
     release_pause=0.6,
 )
-STYLES: dict[str, Style] = {s.name: s for s in (FLUENT, DELIBERATE)}
+# Ablations of the deliberate style, each without one of its parts (same seeds, same scenes; the
+# benchmark's own question, not the paper's: which part of deliberate data teaches, or hurts).
+#: never carried off target, so never a recovery: its pace, stops, looks and stepped push only
+DELIBERATE_NO_OFFSET = dataclasses.replace(DELIBERATE, name="deliberate_no_offset", offset_prob=0.0)
+#: its offsets, recoveries, slow approach and stepped push, with no dwell anywhere: a paused pose
+#: and a moving one look alike to a policy that sees no velocities
+DELIBERATE_NO_PAUSE = dataclasses.replace(
+    DELIBERATE, name="deliberate_no_pause", look_pause=0.0, step_pause=0.0, release_pause=FLUENT.release_pause
+)
+STYLES: dict[str, Style] = {s.name: s for s in (FLUENT, DELIBERATE, DELIBERATE_NO_OFFSET, DELIBERATE_NO_PAUSE)}
 
 
 def get_style(name: str) -> Style:

@@ -41,9 +41,24 @@ RATE_CLAIMS = [
     # of the deliberate style before 1aece1c, whose offsets and side-steps went in random directions
     ("deliberate (random side-steps) > fluent (baseline)", "baseline/deliberate_random", "baseline/fluent"),
     ("deliberate > deliberate with random side-steps (baseline)", "baseline/deliberate", "baseline/deliberate_random"),
+    # the deliberate style's ablations (demos/styles.py): the coverage story says its offsets and
+    # recoveries teach; a policy without velocities may be misled by its pauses
+    (
+        "deliberate > deliberate without offset carries (baseline)",
+        "baseline/deliberate",
+        "baseline/deliberate_no_offset",
+    ),
+    ("deliberate without pauses > deliberate (baseline)", "baseline/deliberate_no_pause", "baseline/deliberate"),
+    ("deliberate without offset carries > fluent (baseline)", "baseline/deliberate_no_offset", "baseline/fluent"),
+    ("deliberate without pauses > fluent (baseline)", "baseline/deliberate_no_pause", "baseline/fluent"),
 ]
 #: the deliberate data conditions the contrasts are tested on, and how a claim names each
-DELIBERATE_DATA = {"deliberate": "deliberate", "deliberate_random": "deliberate (random side-steps)"}
+DELIBERATE_DATA = {
+    "deliberate": "deliberate",
+    "deliberate_random": "deliberate (random side-steps)",
+    "deliberate_no_offset": "deliberate without offset carries",
+    "deliberate_no_pause": "deliberate without pauses",
+}
 
 
 def _successes(trials: list[dict], levels: tuple[str, ...] | None = None) -> np.ndarray:
@@ -77,6 +92,20 @@ def _verdict(p_for: float, p_against: float) -> str:
     return "not separable at this scale"
 
 
+def _on_common_tasks(a: list[dict], b: list[dict]) -> tuple[list[dict], list[dict], str]:
+    """Both rows' trials on the tasks both were evaluated on: a row of two tasks tested against
+    one of six would compare tasks, not data. The suffix, for the claim's name, says which."""
+    ka, kb = {t["task"] for t in a}, {t["task"] for t in b}
+    common = ka & kb
+    if common == ka == kb:
+        return a, b, ""
+    return (
+        [t for t in a if t["task"] in common],
+        [t for t in b if t["task"] in common],
+        f" [on {', '.join(sorted(common))}]",
+    )
+
+
 def rate_claim(name: str, better: np.ndarray, worse: np.ndarray) -> dict[str, Any]:
     k1, n1, k2, n2 = int(better.sum()), len(better), int(worse.sum()), len(worse)
     p_for, p_against = fisher_greater(k1, n1, k2, n2), fisher_greater(k2, n2, k1, n1)
@@ -108,14 +137,16 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
         rows = {k.split(":", 1)[1]: c["trials"] for k, c in cells.items() if k.startswith(profile + ":")}
         for name, a, b in RATE_CLAIMS:
             if a in rows and b in rows:
-                out.append({"profile": profile, **rate_claim(name, _successes(rows[a]), _successes(rows[b]))})
+                ta, tb, on = _on_common_tasks(rows[a], rows[b])
+                if ta:
+                    out.append({"profile": profile, **rate_claim(name + on, _successes(ta), _successes(tb))})
         for data, label in DELIBERATE_DATA.items():
             if f"baseline/{data}" not in rows or "baseline/fluent" not in rows:
                 continue
-            d, f = rows[f"baseline/{data}"], rows["baseline/fluent"]
+            d, f, on = _on_common_tasks(rows[f"baseline/{data}"], rows["baseline/fluent"])
             parts = [_successes(x, (lv,)) for lv in ("hard", "easy") for x in (d, f)]
             if all(len(p) for p in parts):
-                name = f"{label} gain larger on hard than on easy tasks"
+                name = f"{label} gain larger on hard than on easy tasks{on}"
                 gain = lambda dh, fh, de, fe: (dh - fh) - (de - fe)  # noqa: E731
                 row = bootstrap_claim(name, parts, gain)
                 hard, easy = parts[0].mean() - parts[1].mean(), parts[2].mean() - parts[3].mean()
@@ -131,9 +162,10 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
             d, f = rows.get(f"{policy}/{data}"), rows.get(f"{policy}/fluent")
             if not d or not f:
                 continue
+            d, f, on = _on_common_tasks(d, f)
             parts = [_successes([t for t in x if t["m"] == m]) for x in (d, f) for m in (0, 2)]
             if all(len(p) for p in parts):
-                name = f"{policy}: {label} loses less from m = 0 to m = 2 than fluent"
+                name = f"{policy}: {label} loses less from m = 0 to m = 2 than fluent{on}"
                 less = lambda d0, d2, f0, f2: (f0 - f2) - (d0 - d2)  # noqa: E731
                 row = bootstrap_claim(name, parts, less)
                 d0, d2, f0, f2 = (x.mean() for x in parts)

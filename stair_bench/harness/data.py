@@ -18,11 +18,12 @@ from stair_bench.data.reader import DemoFile, check_header, recorded_header
 from stair_bench.data.resample import ResampleConfig, frame_weights
 from stair_bench.data.store import parts_dir
 from stair_bench.demos.generate import generate, generator_header, output_path
+from stair_bench.demos.styles import STYLES
 from stair_bench.errors import ConfigError
 from stair_bench.harness.config import Profile
 from stair_bench.locks import LockedError, wait_for
 
-DATA_CONDITIONS = ("fluent", "deliberate")
+DATA_CONDITIONS = tuple(STYLES)  # a run trains on one style's demos
 
 
 def default_workers() -> int:
