@@ -216,6 +216,24 @@ def test_partial_credit_pools_alignment_and_key_conditions_over_tasks():
     assert "| open_lock | 0/1 (key_grasped 1, lock_held 1, open 1) |" in lines
 
 
+def test_the_ends_of_failed_trials_count_drops_and_misses_per_task():
+    from stair_bench.harness.report import ends_table
+
+    def trial(success, grasped_end, entry):
+        return {"task": "insert_pen_cap", "success": success, "entry_pose_error": entry,
+                "reached": {"pen_grasped": True, "cap_grasped": True, "alignment": entry is not None},
+                "final_conditions": {"pen_grasped": True, "cap_grasped": grasped_end}}  # fmt: skip
+
+    trials = [
+        trial(False, False, [0.003, 0.004, 0.01, 0.0]),  # let the cap go after entering, 5 mm off
+        trial(False, True, None),  # still holding, never entered
+        trial(True, False, [0.001, 0.0, 0.01, 0.0]),  # released on success: not a failure
+        {"task": "insert_pen_cap", "success": False, "reached": {}},  # an older record: left out
+    ]
+    lines = ends_table({"x/fluent": {"trials": trials}}, ["x/fluent"])
+    assert lines[-1] == "| insert_pen_cap | 2 failed: let go 1, never entered 1; entry 3.0 mm |"
+
+
 def test_report_on_nothing_or_a_broken_results_file_fails_in_one_line(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "no results.json" in capsys.readouterr().err
@@ -468,3 +486,46 @@ def test_a_user_policy_keeps_its_own_batch_keys_on_either_track():
 
     assert Clips(ModelConfig()).batch_keys == ("images", "qpos", "actions", "action_mask", "clip")
     assert Clips(ModelConfig(observation="state")).batch_keys == ("state", "qpos", "actions", "action_mask", "clip")
+
+
+class _Replay:
+    """A stand-in policy that plays back a recorded demo's actions, one chunk of 8 at a time."""
+
+    steps_per_chunk = 8
+
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions, self.t = actions, 0
+
+    def reset(self) -> None:
+        self.t = 0
+
+    def act(self, batch, generator=None) -> torch.Tensor:
+        idx = np.minimum(np.arange(self.t, self.t + self.steps_per_chunk), len(self.actions) - 1)
+        self.t += self.steps_per_chunk
+        return torch.from_numpy(self.actions[idx])[None]
+
+
+@pytest.mark.parametrize("drop_at", [None, 150])
+def test_a_trial_records_where_it_entered_the_alignment_and_what_it_still_holds(drop_at):
+    """A fluent demo played back as the policy succeeds, entering the alignment region once
+    with the bowl near the target, and ends placed and let go; the same demo with the grippers
+    opened mid-transport loses the grasp it had reached (a drop) and never enters."""
+    from stair_bench.demos.demonstrator import record
+    from stair_bench.demos.styles import get_style
+    from stair_bench.harness.rollout import drive, make_env
+
+    d = record("stack_bowls", get_style("fluent"), 0, images=False)
+    actions = d.frames["actions"].copy()
+    if drop_at is not None:
+        actions[drop_at:, 6::7] = 0.035  # both grippers open
+    profile = PROFILES["smoke-state"]
+    env = make_env("stack_bowls", profile)
+    obs, _ = env.reset(seed=d.seed)
+    r = drive(_Replay(actions), env, obs, 0, d.seed, len(actions) + 30, profile, "cpu")
+    assert r["final_conditions"].keys() == r["reached"].keys()
+    if drop_at is None:
+        assert r["success"] and r["final_conditions"]["placed"] and not r["final_conditions"]["grasped"]  # released
+        assert r["entry_pose_error"] is not None and np.hypot(*r["entry_pose_error"][:2]) < 0.01
+    else:
+        assert not r["success"] and r["reached"]["grasped"] and not r["final_conditions"]["grasped"]
+        assert r["entry_pose_error"] is None and not r["reached"]["alignment"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -176,6 +177,36 @@ def progress_table(named: dict[str, dict], order: list[str]) -> list[str]:
         )
         + " |"
     )
+    return lines
+
+
+def ends_table(named: dict[str, dict], order: list[str]) -> list[str]:
+    """Markdown: how each row's failed trials ended, per task: how many let go of an object
+    they had grasped (dropped it, or released it off target), how many never entered the
+    alignment region; and, over every trial that entered, the median lateral error on entry
+    [mm]. Only trials that record `final_conditions` count (older ones are left out)."""
+    from stair_bench.tasks import get_task
+
+    names = [n for n in order if any("final_conditions" in t for t in named[n]["trials"])]
+    if not names:
+        return []
+    tasks = list(dict.fromkeys(t["task"] for n in names for t in named[n]["trials"]))
+    lines = ["| task | " + " | ".join(names) + " |", "|" + "---|" * (1 + len(names))]
+    for task in tasks:
+        grasps = list(get_task(task).grasp_keys)
+        cells = []
+        for n in names:
+            trials = [t for t in named[n]["trials"] if t["task"] == task and "final_conditions" in t]
+            failed = [t for t in trials if not t["success"]]
+            if not trials:
+                cells.append("-")
+                continue
+            let_go = sum(any(t["reached"].get(g) and not t["final_conditions"].get(g) for g in grasps) for t in failed)
+            never = sum(t["entry_pose_error"] is None for t in failed)
+            entry = [1000 * math.hypot(*t["entry_pose_error"][:2]) for t in trials if t["entry_pose_error"]]
+            median = f"{statistics.median(entry):.1f} mm" if entry else "-"
+            cells.append(f"{len(failed)} failed: let go {let_go}, never entered {never}; entry {median}")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -588,6 +619,19 @@ def report(
                 "share of its task's key conditions a trial met.",
                 "",
                 *progress_lines,
+                "",
+            ]
+        ends = ends_table(named, t2 + [n for n in TABLE1 if n in rates])
+        if ends:
+            lines += [
+                "### How failed trials ended",
+                "",
+                "Of each row's failed trials, per task: those that let go of an object they had grasped "
+                "(a grasp reached and not held at the end: dropped, or released off target) and those that "
+                "never entered the alignment region; and the median lateral pose error [mm] on first entering "
+                "it, over every trial that did.",
+                "",
+                *ends,
                 "",
             ]
         t1 = [n for n in TABLE1 if n in rates]

@@ -85,7 +85,9 @@ def drive(
     execution: str = "receding",
 ) -> dict:
     """The policy in control of `env` from `obs` for up to `horizon` steps, until success or a
-    physics error: success, steps, the key conditions ever reached, the final pose error."""
+    physics error: success, steps, the key conditions ever reached and those still true at the
+    end (in a failed trial a grasp reached and lost is a drop, or a release off target), and
+    the pose error when the alignment region was first entered (None if never) and at the end."""
     track = profile.observation
     if execution not in EXECUTIONS:
         raise ConfigError(f"execution must be one of {list(EXECUTIONS)}, got {execution!r}")
@@ -96,7 +98,7 @@ def drive(
     # How far a trial got, for partial credit: each key condition ever true, alignment reached.
     reached = dict.fromkeys([*env.task.key_conditions(env.data), "alignment"], False)
     generator = torch.Generator(device=dev).manual_seed(seed)
-    terminated = False
+    terminated, entry_error, now = False, None, {}
     while steps < horizon and not success and not terminated:
         if steps % replan == 0:
             batch = observation_batch(obs, track, task_index, dev, env.task.instruction)
@@ -113,10 +115,14 @@ def drive(
         success = bool(info["is_success"])
         now = {**env.task.key_conditions(env.data), "alignment": env.task.in_alignment(env.data)}
         reached = {k: reached[k] or bool(v) for k, v in now.items()}
+        if entry_error is None and now["alignment"]:
+            entry_error = [float(x) for x in env.task.pose_error(env.data)]
     return {
         "success": success,
         "steps": steps,
         "reached": reached,
+        "final_conditions": {k: bool(v) for k, v in now.items()},
+        "entry_pose_error": entry_error,
         "final_pose_error": [float(x) for x in env.task.pose_error(env.data)],
         **({"physics_error": env.physics_error} if env.physics_error else {}),
         "_frames": frames,
