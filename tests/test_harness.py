@@ -56,6 +56,22 @@ def test_interrupted_training_resumes_the_same_run(tmp_path, data_dir, monkeypat
     assert steps == sorted(steps) and steps[-1] == PROFILES["smoke"].steps
 
 
+def test_a_steps_profile_trains_longer_on_the_same_demos_as_a_run_of_its_own(tmp_path, data_dir):
+    from stair_bench.harness.config import get_profile
+
+    base = train_mod.train("baseline", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    longer = train_mod.train("baseline", "fluent", TASKS, "smoke-steps30", tmp_path, data_dir, "cpu", progress=False)
+    assert longer != base and "smoke-steps30" in longer.name
+    assert torch.load(longer / "checkpoint.pt", weights_only=False)["step"] == 30
+    config = json.loads((longer / "config.json").read_text())
+    assert config["profile"]["name"] == "smoke-steps30" and config["profile"]["steps"] == 30
+    assert json.loads((base / "config.json").read_text())["data_files"] == config["data_files"]  # the same demos
+    same = dataclasses.replace(get_profile("smoke-steps30"), name="smoke", steps=20, data_folder="")
+    assert same == PROFILES["smoke"]  # nothing else changed
+    with pytest.raises(LookupError, match="profile"):
+        get_profile("smoke-steps0")
+
+
 def test_evaluation_seeds_are_disjoint_from_every_training_seed():
     most = max(p.episodes for p in PROFILES.values())
     train_seeds = {episode_seed(s, i, k) for s in range(10) for i in range(most) for k in range(MAX_ATTEMPTS)}

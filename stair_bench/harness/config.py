@@ -114,6 +114,13 @@ PROFILES: dict[str, Profile] = {
 
 
 def get_profile(name: str) -> Profile:
+    """A named profile, or `<profile>-steps<N>`: that profile trained for N steps on the same
+    demos (a training-budget probe, e.g. for data whose demos are longer; a profile of its own
+    in the report, so its rows never pool with the base profile's)."""
+    base, sep, steps = name.rpartition("-steps")
+    if sep and base in PROFILES and steps.isdigit() and int(steps) > 0:
+        prof = PROFILES[base]
+        return dataclasses.replace(prof, name=name, steps=int(steps), data_folder=prof.data_name)
     if name not in PROFILES:
         raise UnknownNameError("profile", name, PROFILES)
     return PROFILES[name]

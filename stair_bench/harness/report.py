@@ -16,7 +16,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from stair_bench.errors import ConfigError
+from stair_bench.errors import ConfigError, UnknownNameError
 from stair_bench.paths import asset_path
 
 LEVELS = ("easy", "middle", "hard")
@@ -526,13 +526,16 @@ def report(
     out.mkdir(parents=True, exist_ok=True)  # only once there is something to report
     if data_dir is not None:
         from stair_bench.demos.generate import output_path
-        from stair_bench.harness.config import PROFILES
+        from stair_bench.harness.config import get_profile
 
         for key, cell in cells.items():
             profile, name = key.split(":", 1)
             style = name.split("/")[1]
+            try:
+                folder = get_profile(profile).data_name
+            except UnknownNameError:  # a profile this version does not know: its own folder
+                folder = profile
             for task in dict.fromkeys(t["task"] for t in cell["trials"]):
-                folder = PROFILES[profile].data_name if profile in PROFILES else profile
                 path = output_path(Path(data_dir) / folder, task, style)
                 if path.exists() and not any(Path(f).resolve() == path.resolve() for f in cell["data_files"]):
                     cell["data_files"].add(str(path.resolve()))
