@@ -23,9 +23,22 @@ import numpy as np
 ALPHA = 0.05
 BOOTSTRAP = 10_000
 
-#: (name, better row, worse row[, levels]) over "policy/data"; levels restricts the trials
+#: the deliberate data conditions, and how a claim names each: each is tested against fluent
+#: (the paper's first claim) and in the contrasts. Not the paper's: `deliberate_random`, the
+#: published rows of the style before 1aece1c, whose offsets and side-steps went in random
+#: directions; the two ablations of the current style (demos/styles.py).
+DELIBERATE_DATA = {
+    "deliberate": "deliberate",
+    "deliberate_random": "deliberate (random side-steps)",
+    "deliberate_no_offset": "deliberate without offset carries",
+    "deliberate_no_pause": "deliberate without pauses",
+}
+#: (name, better row, worse row) over "policy/data"
 RATE_CLAIMS = [
-    ("deliberate > fluent (baseline)", "baseline/deliberate", "baseline/fluent"),
+    *(
+        (f"{label} > fluent (baseline)", f"baseline/{data}", "baseline/fluent")
+        for data, label in DELIBERATE_DATA.items()
+    ),
     ("resample > fluent", "resample/fluent", "baseline/fluent"),
     ("deliberate > resample", "baseline/deliberate", "resample/fluent"),
     # Sec. 4.4: resampling tuned to deliberate's alignment budget still trails it (coverage, not weight)
@@ -37,28 +50,16 @@ RATE_CLAIMS = [
     ("STAIR (state clip) / deliberate > baseline / deliberate", "stair_state/deliberate", "baseline/deliberate"),
     ("bc: deliberate > fluent (Table 1)", "bc/deliberate", "bc/fluent"),
     ("bc: resample > fluent (Table 1)", "bc_resample/fluent", "bc/fluent"),
-    # not the paper's: the benchmark's own question, what kind of correction teaches. Published rows
-    # of the deliberate style before 1aece1c, whose offsets and side-steps went in random directions
-    ("deliberate (random side-steps) > fluent (baseline)", "baseline/deliberate_random", "baseline/fluent"),
+    # not the paper's: what kind of correction teaches. The coverage story says deliberate's
+    # offsets and recoveries do; a policy without velocities may be misled by its pauses
     ("deliberate > deliberate with random side-steps (baseline)", "baseline/deliberate", "baseline/deliberate_random"),
-    # the deliberate style's ablations (demos/styles.py): the coverage story says its offsets and
-    # recoveries teach; a policy without velocities may be misled by its pauses
     (
         "deliberate > deliberate without offset carries (baseline)",
         "baseline/deliberate",
         "baseline/deliberate_no_offset",
     ),
     ("deliberate without pauses > deliberate (baseline)", "baseline/deliberate_no_pause", "baseline/deliberate"),
-    ("deliberate without offset carries > fluent (baseline)", "baseline/deliberate_no_offset", "baseline/fluent"),
-    ("deliberate without pauses > fluent (baseline)", "baseline/deliberate_no_pause", "baseline/fluent"),
 ]
-#: the deliberate data conditions the contrasts are tested on, and how a claim names each
-DELIBERATE_DATA = {
-    "deliberate": "deliberate",
-    "deliberate_random": "deliberate (random side-steps)",
-    "deliberate_no_offset": "deliberate without offset carries",
-    "deliberate_no_pause": "deliberate without pauses",
-}
 
 
 def _successes(trials: list[dict], levels: tuple[str, ...] | None = None) -> np.ndarray:
