@@ -11,6 +11,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -88,8 +89,13 @@ def _who_died(processes: list, error: BaseException) -> str:
     """The worker(s) that ended on their own (not the siblings the pool then terminated)."""
     if error.__cause__ is not None and "unpickl" in str(error.__cause__).lower():
         return f"a worker's result could not be read back ({error.__cause__})"
+    # The pool's own thread reaps its workers too; a poll that loses that race reads None for a
+    # process already gone, so read again until every code is in (or a few seconds pass).
+    deadline = time.monotonic() + 5.0
     for p in processes:
         p.join(timeout=1.0)
+    while any(p.exitcode is None for p in processes) and time.monotonic() < deadline:
+        time.sleep(0.05)
     dead = [p for p in processes if p.exitcode not in (None, 0, -15)]
     if not dead:
         return "a worker died"
