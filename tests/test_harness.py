@@ -216,6 +216,19 @@ def test_level_plot_takes_cells_at_zero_and_all_successes(tmp_path):
     assert (tmp_path / "a.png").stat().st_size > 1000
 
 
+def test_a_row_on_fewer_tasks_says_so_in_the_level_figure():
+    from stair_bench.harness.report import bar_labels, cell_rates
+
+    def trials(tasks):
+        return [{"task": t, "level": "middle", "success": i % 2 == 0} for t in tasks for i in range(4)]
+
+    full = cell_rates(trials(["stack_bowls", "insert_flowers", "insert_pen_cap", "open_lock"]))
+    part = cell_rates(trials(["insert_flowers", "insert_pen_cap"]))
+    labels = bar_labels([("baseline/fluent", full, {}), ("baseline/deliberate_no_pause", part, {})])
+    assert labels == ["baseline/fluent (sim)", "baseline/deliberate_no_pause (sim, 2 of 4 tasks)"]
+    assert bar_labels([("a", part, {}), ("b", part, {})]) == ["a (sim)", "b (sim)"]
+
+
 def test_partial_credit_pools_alignment_and_key_conditions_over_tasks():
     from stair_bench.harness.report import progress, progress_table
 

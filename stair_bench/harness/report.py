@@ -127,6 +127,22 @@ def cell_rates(trials: list[dict]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def row_tasks(rates: dict[str, dict[str, Any]]) -> list[str]:
+    """The tasks a row's cell_rates has trials on (its keys beyond the levels and overall)."""
+    return [k for k, r in rates.items() if k not in (*LEVELS, "overall") and r and r["n"]]
+
+
+def bar_labels(entries: list[tuple[str, dict, dict]]) -> list[str]:
+    """Legend labels for a level figure's rows. A row evaluated on fewer tasks than the widest
+    pools its levels and overall over those alone, so its label says how many it covers."""
+    covered = [len(row_tasks(sim)) for _, sim, _ in entries]
+    widest = max(covered, default=0)
+    return [
+        f"{name} (sim)" if n >= widest else f"{name} (sim, {n} of {widest} tasks)"
+        for (name, _, _), n in zip(entries, covered, strict=True)
+    ]
+
+
 def _fmt(r: dict[str, Any] | None) -> str:
     if not r or not r["n"]:
         return "-"
@@ -429,7 +445,7 @@ def plot_levels(entries: list[tuple[str, dict, dict]], out: Path, title: str) ->
     fig, ax = plt.subplots(figsize=(1.6 + 1.9 * len(cols), 3.8))
     width = 0.8 / max(1, len(entries))
     x = np.arange(len(cols))
-    for i, (name, sim, paper) in enumerate(entries):
+    for i, ((_, sim, paper), label) in enumerate(zip(entries, bar_labels(entries), strict=True)):
         pos = x - 0.4 + width * (i + 0.5)
         vals = [100 * (sim[c]["rate"] or 0) if sim.get(c) and sim[c]["n"] else np.nan for c in cols]
         # error bars from the Wilson bounds (clamped: at 0/n the bound equals the rate up to rounding)
@@ -441,7 +457,7 @@ def plot_levels(entries: list[tuple[str, dict, dict]], out: Path, title: str) ->
             max(0.0, 100 * sim[c]["hi"] - v) if sim.get(c) and sim[c]["n"] else 0
             for v, c in zip(vals, cols, strict=True)
         ]
-        bars = ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=f"{name} (sim)")
+        bars = ax.bar(pos, vals, width, yerr=[lo, hi], capsize=2, label=label)
         # a 0% bar has no height: a tick at its value keeps it visible
         ax.scatter(pos, vals, marker="_", s=120, color=bars.patches[0].get_facecolor(), zorder=3)
         marks = [paper.get(c, np.nan) for c in cols]
