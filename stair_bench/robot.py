@@ -286,15 +286,19 @@ def _checker(spec: mujoco.MjSpec, name: str, rgb: list, size: float) -> str:
 
 
 def _add_room(spec: mujoco.MjSpec, platform: Platform) -> None:
-    """Floor and walls (platform.toml [scene]): visual geoms only, so the physics is the same
-    with or without them; they exist so that no camera view is mostly black."""
+    """Floor and walls (platform.toml [scene]), so that no camera view is mostly black. The walls
+    are visual only. The floor collides: an object knocked off the table lands on it, where
+    before it fell without end (km away by the horizon, in 81 of 2,400 state-track trials) and
+    its trial's final pose error meant nothing. Nothing on the table reaches the floor, so every
+    episode that keeps its objects on the table is the same step for step."""
     room = platform.scene
     world, floor_z = spec.worldbody, -platform.table_size[2]
     visual = {"contype": 0, "conaffinity": 0, "group": 1}
     half = (4.0, 4.0)
     world.add_geom(
         name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[*half, PLANE_GRID_M], pos=[0.4, 0.0, floor_z],
-        material=_checker(spec, "floor", room["floor_rgb"], room["floor_checker_m"]), **visual,
+        material=_checker(spec, "floor", room["floor_rgb"], room["floor_checker_m"]), group=1,
+        friction=[0.8, 0.005, 0.0001],
     )  # fmt: skip
     h = room["wall_height_m"] / 2
     wall = _checker(spec, "wall", room["wall_rgb"], room["wall_checker_m"])

@@ -58,9 +58,10 @@ def test_small_objects_reach_six_pixels_at_the_paper_resolution(task):
     assert min(pixels.values()) >= 6, pixels
 
 
-def test_no_camera_looks_into_the_void_and_the_room_is_visual_only():
+def test_no_camera_looks_into_the_void_and_the_walls_are_visual_only():
     """The floor and walls fill what lies beyond the table (no background pixel in any view at
-    reset), and take part in no contact: the physics is the room-less model's."""
+    reset). The walls take part in no contact; the floor does, for what falls off the table
+    (tests/test_physics_errors.py), and touches nothing at reset."""
     from stair_bench.env import StairBenchEnv
 
     env = StairBenchEnv("stack_bowls", obs_mode="rgb", image_size=32)
@@ -68,9 +69,12 @@ def test_no_camera_looks_into_the_void_and_the_room_is_visual_only():
     for cam in robot.CAMERAS:
         seg = env.render_camera(cam, segmentation=True)
         assert (seg[..., 0] >= 0).all(), f"{cam}: {(seg[..., 0] < 0).mean():.0%} background"
-    for name in ("floor", "back_wall", "far_wall"):
+    for name in ("back_wall", "far_wall"):
         g = env.model.geom(name)
         assert g.contype == 0 and g.conaffinity == 0, name
+    floor = env.model.geom("floor").id
+    contacts = env.data.contact[: env.data.ncon]
+    assert not np.isin(floor, np.concatenate([contacts.geom1, contacts.geom2])), "the floor touches something at reset"
     env.close()
 
 
