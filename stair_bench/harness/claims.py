@@ -45,6 +45,9 @@ RATE_CLAIMS = [
     ("deliberate > resample at a matched alignment budget", "baseline/deliberate", "resample_matched/fluent"),
     ("STAIR / fluent > baseline / fluent", "stair/fluent", "baseline/fluent"),
     ("STAIR / deliberate > baseline / deliberate", "stair/deliberate", "baseline/deliberate"),
+    # Sec. 4.3's third pattern: STAIR on deliberate data is the strongest row (the data-level
+    # and model-level remedies are complementary), so above STAIR on fluent data too
+    ("STAIR / deliberate > STAIR / fluent (the remedies add up)", "stair/deliberate", "stair/fluent"),
     # the ablation whose clip is the privileged state window (policies/stair_state.toml)
     ("STAIR (state clip) / fluent > baseline / fluent", "stair_state/fluent", "baseline/fluent"),
     ("STAIR (state clip) / deliberate > baseline / deliberate", "stair_state/deliberate", "baseline/deliberate"),
