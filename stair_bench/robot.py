@@ -246,6 +246,10 @@ def _add_camera(parent: mujoco.MjsBody, cam: CameraSpec) -> None:
     )
 
 
+# Sliding, torsional and rolling friction of the table top, and of the floor beneath it.
+TABLE_FRICTION = [0.8, 0.005, 0.0001]
+
+
 def add_stage(spec: mujoco.MjSpec, platform: Platform) -> None:
     """The table, lights and render settings: the scene before any robot or object."""
     spec.visual.global_.offwidth = 1280
@@ -262,7 +266,7 @@ def add_stage(spec: mujoco.MjSpec, platform: Platform) -> None:
         size=[sx / 2, sy / 2, sz / 2],
         pos=[platform.table_center_x, 0.0, -sz / 2],
         rgba=list(platform.table_rgba),
-        friction=[0.8, 0.005, 0.0001],
+        friction=TABLE_FRICTION,
     )
     _add_room(spec, platform)
     _add_camera(world, next(c for c in platform.cameras if c.parent == "world"))
@@ -287,10 +291,9 @@ def _checker(spec: mujoco.MjSpec, name: str, rgb: list, size: float) -> str:
 
 def _add_room(spec: mujoco.MjSpec, platform: Platform) -> None:
     """Floor and walls (platform.toml [scene]), so that no camera view is mostly black. The walls
-    are visual only. The floor collides: an object knocked off the table lands on it, where
-    before it fell without end (km away by the horizon, in 81 of 2,400 state-track trials) and
-    its trial's final pose error meant nothing. Nothing on the table reaches the floor, so every
-    episode that keeps its objects on the table is the same step for step."""
+    are visual only. The floor collides, so that an object knocked off the table lands rather
+    than falling without end (its trial's final pose error then meant nothing); nothing on the
+    table reaches it, so an episode that keeps its objects on the table is the same step for step."""
     room = platform.scene
     world, floor_z = spec.worldbody, -platform.table_size[2]
     visual = {"contype": 0, "conaffinity": 0, "group": 1}
@@ -298,7 +301,7 @@ def _add_room(spec: mujoco.MjSpec, platform: Platform) -> None:
     world.add_geom(
         name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[*half, PLANE_GRID_M], pos=[0.4, 0.0, floor_z],
         material=_checker(spec, "floor", room["floor_rgb"], room["floor_checker_m"]), group=1,
-        friction=[0.8, 0.005, 0.0001],
+        friction=TABLE_FRICTION,
     )  # fmt: skip
     h = room["wall_height_m"] / 2
     wall = _checker(spec, "wall", room["wall_rgb"], room["wall_checker_m"])
