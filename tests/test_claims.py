@@ -212,3 +212,23 @@ def test_rows_evaluated_on_different_tasks_are_compared_on_the_tasks_they_share(
     rate = next(c for c in got if c["claim"].startswith("deliberate > fluent (baseline)"))
     assert rate["claim"] == "deliberate > fluent (baseline) [on a]"
     assert (rate["a"], rate["b"]) == ("5/20", "5/20") and rate["verdict"] == "not separable at this scale"
+
+
+def test_the_central_result_is_a_share_of_a_gain_and_needs_the_gain_first():
+    name = "STAIR / fluent recovers most of the deliberate gain (the paper's central result)"
+    base = {"baseline/fluent": _trials(10, 100), "baseline/deliberate": _trials(40, 100)}
+    most = {c["claim"]: c for c in claims(_cells({**base, "stair/fluent": _trials(36, 100)}))}[name]
+    assert most["verdict"] == "supported" and most["a"].startswith("0.87 of the gain"), most
+    little = {c["claim"]: c for c in claims(_cells({**base, "stair/fluent": _trials(12, 100)}))}[name]
+    assert little["verdict"] == "contradicted", little
+    # no gain to share: the test is not run, whatever STAIR scores, and the table says why
+    flat = {"baseline/fluent": _trials(35, 100), "baseline/deliberate": _trials(15, 100),
+            "stair/fluent": _trials(60, 100)}  # fmt: skip
+    rows = claims(_cells(flat))
+    none = {c["claim"]: c for c in rows}[name]
+    assert none["verdict"].startswith("not testable as framed") and none["p"] is None, none
+    assert "15/100" in none["verdict"] and "35/100" in none["verdict"]
+    from stair_bench.harness.claims import format_claims
+
+    (line,) = [x for x in format_claims(rows) if name in x]
+    assert "| - |" in line

@@ -9,7 +9,9 @@ way), or *not separable at this scale*, with the trials per row a two-proportion
 for 80% power at the observed rates. The hard-vs-easy contrast is *not supported* where it
 holds only as a smaller loss (deliberate trailing fluent on hard tasks too): the paper claims
 a gain. Likewise the recovery drop where the deliberate row is no higher at m = 2 (a floor
-falls less).
+falls less). The paper's central result, STAIR on fluent data recovering most of the deliberate
+gain, is a share of a difference: it is tested only where the deliberate gain itself is
+supported, and otherwise says it cannot be (a share of no gain has no meaning).
 """
 
 from __future__ import annotations
@@ -133,6 +135,28 @@ def bootstrap_claim(name: str, samples: list[np.ndarray], contrast, seed: int = 
             "verdict": _verdict(p_for, p_against)}  # fmt: skip
 
 
+#: the share of the deliberate gain that "most" means (Sec. 4.3: 50.0 to 62.2 of 64.4, 0.85)
+MOST = 0.5
+
+
+def gain_recovered_claim(stair: list[dict], fluent: list[dict], deliberate: list[dict]) -> dict[str, Any]:
+    """STAIR / fluent recovers most (> MOST) of the deliberate gain over baseline / fluent:
+    (S - F) - MOST (D - F) > 0, bootstrapped, once D > F is itself supported (Fisher)."""
+    common = {t["task"] for t in stair} & {t["task"] for t in fluent} & {t["task"] for t in deliberate}
+    on = "" if all({t["task"] for t in x} == common for x in (stair, fluent, deliberate)) else (
+        f" [on {', '.join(sorted(common))}]")  # fmt: skip
+    s, f, d = (_successes([t for t in x if t["task"] in common]) for x in (stair, fluent, deliberate))
+    name = f"STAIR / fluent recovers most of the deliberate gain (the paper's central result){on}"
+    gain = d.mean() - f.mean()
+    if fisher_greater(int(d.sum()), len(d), int(f.sum()), len(f)) >= ALPHA:
+        return {"claim": name, "a": f"gain {gain:+.3f}", "b": "", "test": "needs deliberate > fluent first",
+                "p": None, "verdict": "not testable as framed: no deliberate gain over fluent to recover "
+                f"(baseline / deliberate {int(d.sum())}/{len(d)}, / fluent {int(f.sum())}/{len(f)})"}  # fmt: skip
+    row = bootstrap_claim(name, [s, f, d], lambda s_, f_, d_: (s_ - f_) - MOST * (d_ - f_))
+    row["a"] = f"{(s.mean() - f.mean()) / gain:.2f} of the gain ({s.mean():.2f} vs {f.mean():.2f} to {d.mean():.2f})"
+    return row
+
+
 def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> list[dict[str, Any]]:
     """Every claim whose rows exist, per profile."""
     out = []
@@ -158,6 +182,9 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
                 if row["verdict"] == "supported" and hard <= 0:  # a smaller loss is not a larger gain
                     row["verdict"] = "not supported: deliberate gains nothing on hard tasks (a smaller loss only)"
                 out.append({"profile": profile, **row})
+        if all(r in rows for r in ("stair/fluent", "baseline/fluent", "baseline/deliberate")):
+            row = gain_recovered_claim(rows["stair/fluent"], rows["baseline/fluent"], rows["baseline/deliberate"])
+            out.append({"profile": profile, **row})
     for profile in sorted({k.split(":", 1)[0] for k in recovery or {}}):
         rows = {k.split(":", 1)[1]: c["trials"] for k, c in (recovery or {}).items() if k.startswith(profile + ":")}
         for policy, (data, label) in itertools.product(
@@ -186,7 +213,6 @@ def format_claims(rows: list[dict[str, Any]]) -> list[str]:
     lines = ["| profile | claim | a | b | test | p (one-sided) | verdict |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         verdict = r["verdict"] + (f" (~{r['trials_needed']} trials per row)" if r.get("trials_needed") else "")
-        lines.append(
-            f"| {r['profile']} | {r['claim']} | {r['a']} | {r['b']} | {r['test']} | {r['p']:.3g} | {verdict} |"
-        )
+        p = "-" if r["p"] is None else f"{r['p']:.3g}"  # None: no test was run (its premise failed)
+        lines.append(f"| {r['profile']} | {r['claim']} | {r['a']} | {r['b']} | {r['test']} | {p} | {verdict} |")
     return lines
