@@ -232,3 +232,24 @@ def test_the_central_result_is_a_share_of_a_gain_and_needs_the_gain_first():
 
     (line,) = [x for x in format_claims(rows) if name in x]
     assert "| - |" in line
+
+
+def test_the_recovery_drop_is_tested_per_level_too_and_a_flat_floor_is_not_robustness():
+    """Pooled, a level where deliberate holds up can hide behind one where it is at the floor;
+    each level is tested apart, at alpha / 3, and the smaller drop must end significantly higher."""
+    rec = {"baseline/deliberate": _trials(27, 40, "middle", m=0) + _trials(20, 40, "middle", m=2)
+           + _trials(0, 40, "hard", m=0) + _trials(0, 40, "hard", m=2),
+           "baseline/fluent": _trials(37, 40, "middle", m=0) + _trials(5, 40, "middle", m=2)
+           + _trials(15, 40, "hard", m=0) + _trials(14, 40, "hard", m=2)}  # fmt: skip
+    got = {c["claim"]: c for c in claims({}, _cells(rec))}
+    name = "baseline: deliberate loses less from m = 0 to m = 2 than fluent"
+    assert got[name + " [middle tasks]"]["verdict"] == "supported"
+    assert "alpha 0.025" in got[name + " [middle tasks]"]["test"]  # two levels here
+    assert got[name + " [hard tasks]"]["verdict"] == "not separable at this scale"
+    assert got[name]["verdict"].startswith("not supported")  # 20/80 against 19/80 at m = 2
+    assert name + " [easy tasks]" not in got
+    # a smaller drop that ends barely above the fluent row is a floor's flatness
+    flat = {"baseline/deliberate": _trials(7, 40, "middle", m=0) + _trials(6, 40, "middle", m=2),
+            "baseline/fluent": _trials(37, 40, "middle", m=0) + _trials(5, 40, "middle", m=2)}  # fmt: skip
+    (one,) = claims({}, _cells(flat))  # one level: no per-level rows
+    assert one["p"] < 0.05 and one["verdict"].startswith("not supported"), one

@@ -8,8 +8,9 @@ by a bootstrap over trials (10,000 resamples, fixed seed). Verdicts at alpha = 0
 way), or *not separable at this scale*, with the trials per row a two-proportion test would need
 for 80% power at the observed rates. The hard-vs-easy contrast is *not supported* where it
 holds only as a smaller loss (deliberate trailing fluent on hard tasks too): the paper claims
-a gain. Likewise the recovery drop where the deliberate row is no higher at m = 2 (a floor
-falls less). The paper's central result, STAIR on fluent data recovering most of the deliberate
+a gain. Likewise the recovery drop where the deliberate row does not end above the fluent one
+at m = 2 (a floor falls less). The drop is tested pooled and per level, each level at alpha /
+levels: pooled, a level where the deliberate row holds up can hide behind one at its floor. The paper's central result, STAIR on fluent data recovering most of the deliberate
 gain, is a share of a difference: it is tested only where the deliberate gain itself is
 supported, and otherwise says it cannot be (a share of no gain has no meaning).
 """
@@ -21,6 +22,8 @@ import math
 from typing import Any
 
 import numpy as np
+
+from stair_bench.harness.published import LEVELS
 
 ALPHA = 0.05
 BOOTSTRAP = 10_000
@@ -90,10 +93,10 @@ def trials_needed(p1: float, p2: float, alpha: float = ALPHA, power: float = 0.8
     return math.ceil(n)
 
 
-def _verdict(p_for: float, p_against: float) -> str:
-    if p_for < ALPHA:
+def _verdict(p_for: float, p_against: float, alpha: float = ALPHA) -> str:
+    if p_for < alpha:
         return "supported"
-    if p_against < ALPHA:
+    if p_against < alpha:
         return "contradicted"
     return "not separable at this scale"
 
@@ -122,7 +125,9 @@ def rate_claim(name: str, better: np.ndarray, worse: np.ndarray) -> dict[str, An
     return out
 
 
-def bootstrap_claim(name: str, samples: list[np.ndarray], contrast, seed: int = 0) -> dict[str, Any]:
+def bootstrap_claim(
+    name: str, samples: list[np.ndarray], contrast, seed: int = 0, alpha: float = ALPHA
+) -> dict[str, Any]:
     """P(contrast <= 0) under resampling each row's trials: the one-sided p of contrast > 0."""
     rng = np.random.default_rng(seed)
     samples = [np.sort(s) for s in samples]  # the p-value depends on the trials, not on their order
@@ -132,7 +137,7 @@ def bootstrap_claim(name: str, samples: list[np.ndarray], contrast, seed: int = 
         draws[b] = contrast(*[rng.choice(s, len(s)).mean() for s in samples])
     p_for, p_against = float((draws <= 0).mean()), float((draws >= 0).mean())
     return {"claim": name, "a": f"{observed:+.3f}", "b": "", "test": "bootstrap over trials", "p": p_for,
-            "verdict": _verdict(p_for, p_against)}  # fmt: skip
+            "verdict": _verdict(p_for, p_against, alpha)}  # fmt: skip
 
 
 #: the share of the deliberate gain that "most" means (Sec. 4.3: 50.0 to 62.2 of 64.4, 0.85)
@@ -194,17 +199,38 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
             if not d or not f:
                 continue
             d, f, on = _on_common_tasks(d, f)
-            parts = [_successes([t for t in x if t["m"] == m]) for x in (d, f) for m in (0, 2)]
-            if all(len(p) for p in parts):
-                name = f"{policy}: {label} loses less from m = 0 to m = 2 than fluent{on}"
-                less = lambda d0, d2, f0, f2: (f0 - f2) - (d0 - d2)  # noqa: E731
-                row = bootstrap_claim(name, parts, less)
-                d0, d2, f0, f2 = (x.mean() for x in parts)
-                row["a"] = f"{row['a']} (deliberate {d0:.2f} to {d2:.2f}, fluent {f0:.2f} to {f2:.2f})"
-                if row["verdict"] == "supported" and d2 <= f2:  # a floor falls less, and is no more robust
-                    row["verdict"] = "not supported: a smaller drop from a lower start (deliberate not above at m = 2)"
-                out.append({"profile": profile, **row})
+            levels = sorted({t["level"] for t in d} & {t["level"] for t in f}, key=LEVELS.index)
+            # the pool, then each level apart where there are several (at alpha / levels: more tests)
+            for lv in [None, *(levels if len(levels) > 1 else [])]:
+                row = _recovery_drop(d, f, lv, ALPHA if lv is None else ALPHA / len(levels))
+                if row:
+                    where = on if lv is None else f" [{lv} tasks]{on}"
+                    row["claim"] = f"{policy}: {label} loses less from m = 0 to m = 2 than fluent{where}"
+                    out.append({"profile": profile, **row})
     return out
+
+
+def _recovery_drop(d: list[dict], f: list[dict], level: str | None, alpha: float) -> dict[str, Any] | None:
+    """The deliberate row's drop in success from m = 0 to m = 2 is smaller than the fluent row's,
+    bootstrapped; a smaller drop that does not end above the fluent row at m = 2 (Fisher) is a
+    floor's flatness, not robustness (not supported)."""
+    lv = None if level is None else (level,)
+    parts = [_successes([t for t in x if t["m"] == m], lv) for x in (d, f) for m in (0, 2)]
+    if not all(len(p) for p in parts):
+        return None
+    less = lambda d0, d2, f0, f2: (f0 - f2) - (d0 - d2)  # noqa: E731
+    row = bootstrap_claim("", parts, less, alpha=alpha)
+    d0, d2, f0, f2 = (x.mean() for x in parts)
+    row["a"] = f"{row['a']} (deliberate {d0:.2f} to {d2:.2f}, fluent {f0:.2f} to {f2:.2f})"
+    if level is not None:
+        row["test"] += f" (alpha {alpha:.3g}: one of several levels)"
+    # a floor falls less, and is no more robust: the smaller drop must also end higher (Fisher at m = 2)
+    above = fisher_greater(int(parts[1].sum()), len(parts[1]), int(parts[3].sum()), len(parts[3]))
+    if row["verdict"] == "supported" and above >= alpha:
+        row["verdict"] = (
+            f"not supported: a smaller drop from a lower start (deliberate not above at m = 2, p = {above:.2g})"
+        )
+    return row
 
 
 def format_claims(rows: list[dict[str, Any]]) -> list[str]:
