@@ -3,16 +3,17 @@
 Each claim compares rows of one profile (cells "profile:policy/data", as `report` pools them):
 two success rates by Fisher's exact test, one-sided in the claim's direction; a difference of
 differences (the deliberate gain on hard against easy tasks; the recovery drop from m = 0 to 2)
-by a bootstrap over trials (10,000 resamples, fixed seed). Verdicts at alpha = 0.05:
-*supported* (the claim's direction), *contradicted* (the opposite direction, tested the same
-way), or *not separable at this scale*, with the trials per row a two-proportion test would need
-for 80% power at the observed rates. The hard-vs-easy contrast is *not supported* where it
-holds only as a smaller loss (deliberate trailing fluent on hard tasks too): the paper claims
-a gain. Likewise the recovery drop where the deliberate row does not end above the fluent one
-at m = 2 (a floor falls less). The drop is tested pooled and per level, each level at alpha /
-levels: pooled, a level where the deliberate row holds up can hide behind one at its floor. The paper's central result, STAIR on fluent data recovering most of the deliberate
-gain, is a share of a difference: it is tested only where the deliberate gain itself is
-supported, and otherwise says it cannot be (a share of no gain has no meaning).
+by a bootstrap over trials (10,000 resamples, fixed seed). Verdicts at alpha = 0.05: *supported*
+(the claim's direction), *contradicted* (the opposite direction, tested the same way), or *not
+separable at this scale*, with the trials per row a two-proportion test would need for 80% power
+at the observed rates. The hard-vs-easy contrast is *not supported* where it holds only as a
+smaller loss (deliberate trailing fluent on hard tasks too): the paper claims a gain. Likewise
+the recovery drop where the deliberate row does not end above the fluent one at m = 2 (a floor
+falls less). The drop is tested pooled and per level, each level at alpha / levels: pooled, a
+level where the deliberate row holds up can hide behind one at its floor. The paper's central
+result, STAIR on fluent data recovering most of the deliberate gain, is a share of a difference:
+it is tested only where the deliberate gain itself is supported, and otherwise says it cannot be
+(a share of no gain has no meaning).
 """
 
 from __future__ import annotations
