@@ -263,6 +263,14 @@ def test_stats_json_and_plot(state_file, image_file, tmp_path, capsys):
         assert 0 < r["alpha"] < 1 and r["dx_std"] > 0 and r["dz_std"] > 0
         eff = r["resample"]["effective_alignment"]
         assert r["frames_alignment"] < eff <= 3 * r["frames_alignment"]
+    # the inset as the paper's: fluent, resampling as a set of its own (its bar the effective
+    # count, its transport fluent's), then deliberate
+    from stair_bench.data.stats import inset_bars
+
+    bars, label = inset_bars(rows[::-1])
+    assert [b[0] for b in bars] == ["fluent", "resample", "deliberate"]
+    assert bars[1] == ("resample", rows[0]["frames_transport"], rows[0]["resample"]["effective_alignment"])
+    assert "lambda 3" in label and inset_bars(rows[1:])[0] == [("deliberate", *bars[2][1:])]
     direct = file_stats(state_file)
     assert direct["episodes"] == 2 and direct["success_rate"] <= 1.0
     assert plot.stat().st_size > 10_000

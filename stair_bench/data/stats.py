@@ -97,10 +97,24 @@ def format_stats(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def inset_bars(rows: list[dict[str, Any]]) -> tuple[list[tuple[str, float, float]], str]:
+    """The paper's Fig. 4 inset: (set, transport, alignment frames per trajectory) for each set,
+    fluent first, and resampling as a set of its own (fluent's states, so no scatter of its own)
+    whose alignment bar is the effective count; and the alignment bar's legend label."""
+    bars, label = [], "alignment"
+    for r in sorted(rows, key=lambda r: r["style"] != "fluent"):
+        bars.append((r["style"], r["frames_transport"], r["frames_alignment"]))
+        if r["style"] == "fluent" and "resample" in r:
+            rs = r["resample"]
+            bars.append(("resample", r["frames_transport"], rs["effective_alignment"]))
+            label = f"alignment (resample: effective, r {rs['r']}, lambda {rs['lambda']:g})"
+    return bars, label
+
+
 def plot_stats(rows: list[dict[str, Any]], out: str | os.PathLike, capture: dict[str, float]) -> None:
     """Fig. 4-style: per task, the (dx, dz) alignment states of each style over the band of
     lateral offsets that still go in (`capture`: each task's capture range [m], from
-    `env.capture_range`), with inset bars of frames per phase."""
+    `env.capture_range`), with inset bars of frames per phase (`inset_bars`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -136,19 +150,11 @@ def plot_stats(rows: list[dict[str, Any]], out: str | os.PathLike, capture: dict
         ax.set_ylabel("dz to target [mm]")
         ax.legend(loc="upper right", fontsize=7, markerscale=3)
         inset = ax.inset_axes([0.06, 0.62, 0.3, 0.3])
-        names = [r["style"][:5] for r in mine]
-        x = np.arange(len(mine))
-        inset.bar(x - 0.2, [r["frames_transport"] for r in mine], 0.4, label="transport", color="0.6")
-        inset.bar(x + 0.2, [r["frames_alignment"] for r in mine], 0.4, label="alignment", color="tab:red")
-        if "resample" in mine[0]:
-            inset.scatter(
-                x + 0.2,
-                [r["resample"]["effective_alignment"] for r in mine],
-                marker="_",
-                s=80,
-                color="k",
-                label="effective",
-            )
+        bars, effective = inset_bars(mine)
+        names = [b[0] for b in bars]
+        x = np.arange(len(bars))
+        inset.bar(x - 0.2, [b[1] for b in bars], 0.4, label="transport", color="0.6")
+        inset.bar(x + 0.2, [b[2] for b in bars], 0.4, label=effective, color="tab:red")
         inset.set_xticks(x, names, fontsize=6)
         inset.tick_params(labelsize=6)
         inset.set_title("frames / trajectory", fontsize=6, pad=2)
