@@ -244,7 +244,7 @@ def test_the_recovery_drop_is_tested_per_level_too_and_a_flat_floor_is_not_robus
     got = {c["claim"]: c for c in claims({}, _cells(rec))}
     name = "baseline: deliberate loses less from m = 0 to m = 2 than fluent"
     assert got[name + " [middle tasks]"]["verdict"] == "supported"
-    assert "alpha 0.025" in got[name + " [middle tasks]"]["test"]  # two levels here
+    assert "alpha 0.0167" in got[name + " [middle tasks]"]["test"]  # the pool and two levels
     assert got[name + " [hard tasks]"]["verdict"] == "not separable at this scale"
     assert got[name]["verdict"].startswith("not supported")  # 20/80 against 19/80 at m = 2
     assert name + " [easy tasks]" not in got
@@ -253,3 +253,47 @@ def test_the_recovery_drop_is_tested_per_level_too_and_a_flat_floor_is_not_robus
             "baseline/fluent": _trials(37, 40, "middle", m=0) + _trials(5, 40, "middle", m=2)}  # fmt: skip
     (one,) = claims({}, _cells(flat))  # one level: no per-level rows
     assert one["p"] < 0.05 and one["verdict"].startswith("not supported"), one
+
+
+def test_a_level_is_held_to_the_family_alpha_and_a_floor_cannot_contradict():
+    """p = 0.023 passes alone (one level: the pool) and fails as one of a pool and two levels;
+    a fluent row whose smaller drop starts at its floor does not contradict the claim either."""
+    name = "baseline: deliberate loses less from m = 0 to m = 2 than fluent"
+    middle = {"baseline/deliberate": _trials(16, 20, "middle", m=0) + _trials(16, 20, "middle", m=2),
+              "baseline/fluent": _trials(16, 20, "middle", m=0) + _trials(8, 20, "middle", m=2)}  # fmt: skip
+    (alone,) = claims({}, _cells(middle))
+    assert alone["verdict"] == "supported" and 0.0167 < alone["p"] < 0.05, alone
+    easy = {k: v + _trials(10, 20, "easy", m=0) + _trials(10, 20, "easy", m=2) for k, v in middle.items()}
+    got = {c["claim"]: c for c in claims({}, _cells(easy))}
+    assert got[name + " [middle tasks]"]["verdict"] == "not separable at this scale"
+    floor = {"baseline/deliberate": _trials(38, 40, "middle", m=0) + _trials(25, 40, "middle", m=2),
+             "baseline/fluent": _trials(6, 40, "middle", m=0) + _trials(5, 40, "middle", m=2)}  # fmt: skip
+    (row,) = claims({}, _cells(floor))
+    assert row["p"] > 0.95 and row["verdict"].startswith("not separable"), row
+    assert "lower start" in row["verdict"]
+
+
+def test_the_central_result_needs_a_significant_gain_and_weighs_it_by_half():
+    name = "STAIR / fluent recovers most of the deliberate gain (the paper's central result)"
+    small = {"baseline/fluent": _trials(10, 100), "baseline/deliberate": _trials(15, 100),
+             "stair/fluent": _trials(15, 100)}  # fmt: skip
+    row = {c["claim"]: c for c in claims(_cells(small))}[name]
+    assert row["p"] is None and "not significant" in row["verdict"], row
+    # 0.57 of the gain: near the half, so not separable (a weight of 1 would contradict, 0 support)
+    near = {"baseline/fluent": _trials(10, 100), "baseline/deliberate": _trials(40, 100),
+            "stair/fluent": _trials(27, 100)}  # fmt: skip
+    row = {c["claim"]: c for c in claims(_cells(near))}[name]
+    assert row["verdict"] == "not separable at this scale" and row["a"].startswith("0.57"), row
+    # rows on disjoint tasks share nothing to compare: no row at all
+    apart = {"baseline/fluent": _trials(10, 100), "baseline/deliberate": _trials(40, 100),
+             "stair/fluent": [dict(t, task="other") for t in _trials(30, 100)]}  # fmt: skip
+    assert name not in {c["claim"][: len(name)] for c in claims(_cells(apart))}
+
+
+def test_a_bootstrap_p_of_zero_prints_as_a_bound():
+    from stair_bench.harness.claims import format_claims
+
+    rec = {"baseline/deliberate": _trials(20, 20, m=0) + _trials(20, 20, m=2),
+           "baseline/fluent": _trials(20, 20, m=0) + _trials(0, 20, m=2)}  # fmt: skip
+    rows = claims({}, _cells(rec))
+    assert rows[0]["p"] == 0 and "| < 1e-04 |" in format_claims(rows)[2]

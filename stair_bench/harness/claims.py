@@ -145,19 +145,25 @@ def bootstrap_claim(
 MOST = 0.5
 
 
-def gain_recovered_claim(stair: list[dict], fluent: list[dict], deliberate: list[dict]) -> dict[str, Any]:
+def gain_recovered_claim(stair: list[dict], fluent: list[dict], deliberate: list[dict]) -> dict[str, Any] | None:
     """STAIR / fluent recovers most (> MOST) of the deliberate gain over baseline / fluent:
-    (S - F) - MOST (D - F) > 0, bootstrapped, once D > F is itself supported (Fisher)."""
+    (S - F) - MOST (D - F) > 0, bootstrapped, once D > F is itself supported (Fisher). None
+    where the three rows share no task."""
     common = {t["task"] for t in stair} & {t["task"] for t in fluent} & {t["task"] for t in deliberate}
+    if not common:
+        return None
     on = "" if all({t["task"] for t in x} == common for x in (stair, fluent, deliberate)) else (
         f" [on {', '.join(sorted(common))}]")  # fmt: skip
     s, f, d = (_successes([t for t in x if t["task"] in common]) for x in (stair, fluent, deliberate))
     name = f"STAIR / fluent recovers most of the deliberate gain (the paper's central result){on}"
     gain = d.mean() - f.mean()
-    if fisher_greater(int(d.sum()), len(d), int(f.sum()), len(f)) >= ALPHA:
+    p_gain = fisher_greater(int(d.sum()), len(d), int(f.sum()), len(f))
+    if p_gain >= ALPHA:
+        why = "deliberate gains nothing over fluent" if gain <= 0 else "the deliberate gain is not significant"
         return {"claim": name, "a": f"gain {gain:+.3f}", "b": "", "test": "needs deliberate > fluent first",
-                "p": None, "verdict": "not testable as framed: no deliberate gain over fluent to recover "
-                f"(baseline / deliberate {int(d.sum())}/{len(d)}, / fluent {int(f.sum())}/{len(f)})"}  # fmt: skip
+                "p": None, "verdict": f"not testable as framed: {why}, so there is no gain to share out "
+                f"(baseline / deliberate {int(d.sum())}/{len(d)}, / fluent {int(f.sum())}/{len(f)}, "
+                f"Fisher p = {p_gain:.2g})"}  # fmt: skip
     row = bootstrap_claim(name, [s, f, d], lambda s_, f_, d_: (s_ - f_) - MOST * (d_ - f_))
     row["a"] = f"{(s.mean() - f.mean()) / gain:.2f} of the gain ({s.mean():.2f} vs {f.mean():.2f} to {d.mean():.2f})"
     return row
@@ -190,7 +196,8 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
                 out.append({"profile": profile, **row})
         if all(r in rows for r in ("stair/fluent", "baseline/fluent", "baseline/deliberate")):
             row = gain_recovered_claim(rows["stair/fluent"], rows["baseline/fluent"], rows["baseline/deliberate"])
-            out.append({"profile": profile, **row})
+            if row:
+                out.append({"profile": profile, **row})
     for profile in sorted({k.split(":", 1)[0] for k in recovery or {}}):
         rows = {k.split(":", 1)[1]: c["trials"] for k, c in (recovery or {}).items() if k.startswith(profile + ":")}
         for policy, (data, label) in itertools.product(
@@ -201,9 +208,10 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
                 continue
             d, f, on = _on_common_tasks(d, f)
             levels = sorted({t["level"] for t in d} & {t["level"] for t in f}, key=LEVELS.index)
-            # the pool, then each level apart where there are several (at alpha / levels: more tests)
+            # the pool, then each level apart where there are several: exploratory, Bonferroni over
+            # the pool and the levels together, so the family's false "supported" stays <= alpha
             for lv in [None, *(levels if len(levels) > 1 else [])]:
-                row = _recovery_drop(d, f, lv, ALPHA if lv is None else ALPHA / len(levels))
+                row = _recovery_drop(d, f, lv, ALPHA if lv is None else ALPHA / (len(levels) + 1))
                 if row:
                     where = on if lv is None else f" [{lv} tasks]{on}"
                     row["claim"] = f"{policy}: {label} loses less from m = 0 to m = 2 than fluent{where}"
@@ -213,8 +221,8 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
 
 def _recovery_drop(d: list[dict], f: list[dict], level: str | None, alpha: float) -> dict[str, Any] | None:
     """The deliberate row's drop in success from m = 0 to m = 2 is smaller than the fluent row's,
-    bootstrapped; a smaller drop that does not end above the fluent row at m = 2 (Fisher) is a
-    floor's flatness, not robustness (not supported)."""
+    bootstrapped. A smaller drop is robustness only where that row also ends significantly
+    higher at m = 2 (Fisher): otherwise it is a floor's flatness, either way round."""
     lv = None if level is None else (level,)
     parts = [_successes([t for t in x if t["m"] == m], lv) for x in (d, f) for m in (0, 2)]
     if not all(len(p) for p in parts):
@@ -224,12 +232,16 @@ def _recovery_drop(d: list[dict], f: list[dict], level: str | None, alpha: float
     d0, d2, f0, f2 = (x.mean() for x in parts)
     row["a"] = f"{row['a']} (deliberate {d0:.2f} to {d2:.2f}, fluent {f0:.2f} to {f2:.2f})"
     if level is not None:
-        row["test"] += f" (alpha {alpha:.3g}: one of several levels)"
-    # a floor falls less, and is no more robust: the smaller drop must also end higher (Fisher at m = 2)
-    above = fisher_greater(int(parts[1].sum()), len(parts[1]), int(parts[3].sum()), len(parts[3]))
-    if row["verdict"] == "supported" and above >= alpha:
+        row["test"] += f" (exploratory, alpha {alpha:.3g}: the pool and each level)"
+    (kd, nd), (kf, nf) = ((int(x.sum()), len(x)) for x in (parts[1], parts[3]))
+    if row["verdict"] == "supported" and (p := fisher_greater(kd, nd, kf, nf)) >= alpha:
         row["verdict"] = (
-            f"not supported: a smaller drop from a lower start (deliberate not above at m = 2, p = {above:.2g})"
+            f"not supported: a smaller drop from a lower start (not significantly above at m = 2, p = {p:.2g})"
+        )
+    elif row["verdict"] == "contradicted" and (p := fisher_greater(kf, nf, kd, nd)) >= alpha:
+        row["verdict"] = (
+            "not separable at this scale: fluent's smaller drop is from a lower start "
+            f"(not significantly above at m = 2, p = {p:.2g})"
         )
     return row
 
@@ -241,5 +253,7 @@ def format_claims(rows: list[dict[str, Any]]) -> list[str]:
     for r in rows:
         verdict = r["verdict"] + (f" (~{r['trials_needed']} trials per row)" if r.get("trials_needed") else "")
         p = "-" if r["p"] is None else f"{r['p']:.3g}"  # None: no test was run (its premise failed)
+        if r["p"] == 0 and r["test"].startswith("bootstrap"):
+            p = f"< {1 / BOOTSTRAP:.0e}"  # no resample crossed zero
         lines.append(f"| {r['profile']} | {r['claim']} | {r['a']} | {r['b']} | {r['test']} | {p} | {verdict} |")
     return lines
