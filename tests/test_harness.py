@@ -558,3 +558,14 @@ def test_a_trial_records_where_it_entered_the_alignment_and_what_it_still_holds(
     else:
         assert not r["success"] and r["reached"]["grasped"] and not r["final_conditions"]["grasped"]
         assert r["entry_pose_error"] is None and not r["reached"]["alignment"]
+
+
+def test_recovery_lines_pair_each_policy_by_colour_and_tell_data_by_line():
+    from stair_bench.harness.report import recovery_style
+
+    pols = ["baseline", "bc", "stair"]
+    fl, de = recovery_style("stair/fluent", pols), recovery_style("stair/deliberate", pols)
+    assert fl["color"] == de["color"] != recovery_style("baseline/fluent", pols)["color"]
+    assert (fl["linestyle"], de["linestyle"]) == ("-", "--")
+    assert recovery_style("baseline/deliberate_random", pols)["linestyle"] == ":"
+    assert recovery_style("scripted-fluent/fluent", pols)["color"] == "0.55"  # references in grey

@@ -400,8 +400,24 @@ def recovery_section(cells: dict[str, dict], out: Path | None) -> list[str]:
     return lines
 
 
+#: line style by data: fluent-trained rows solid, deliberate-trained ones dashed (the contrast
+#: the recovery claim is about); any other data dotted
+DATA_LINES = {"fluent": "-", "deliberate": "--"}
+
+
+def recovery_style(row: str, policies: list[str]) -> dict[str, Any]:
+    """A recovery line's look ("policy/data"): one colour per policy (its place in `policies`),
+    the line by data, so each policy's fluent and deliberate curves read as a pair."""
+    policy, data = row.split("/", 1)
+    style = {"linestyle": DATA_LINES.get(data, ":"), "marker": "o" if data == "fluent" else "s"}
+    if policy.startswith("scripted"):  # the references: thin and grey, behind the policies
+        return {**style, "color": "0.55", "lw": 1.0, "markersize": 3, "zorder": 1}
+    return {**style, "color": f"C{policies.index(policy) % 10}", "lw": 1.5, "markersize": 4}
+
+
 def plot_recovery(rates: dict[str, dict], out: Path) -> None:
-    """Success vs m with Wilson intervals: a panel per level and overall, a line per row."""
+    """Success vs m with Wilson intervals: a panel per level and overall, a line per row
+    (`recovery_style`: colour by policy, line by data)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -410,7 +426,8 @@ def plot_recovery(rates: dict[str, dict], out: Path) -> None:
     from stair_bench.paths import atomic_write
 
     cols = [*LEVELS, "overall"]
-    fig, axes = plt.subplots(1, len(cols), figsize=(3.0 * len(cols), 3.2), sharey=True)
+    fig, axes = plt.subplots(1, len(cols), figsize=(3.0 * len(cols) + 2.2, 3.2), sharey=True)
+    policies = sorted({k.split(":", 1)[1].split("/")[0] for k in rates} - {""})
     for ax, col in zip(axes, cols, strict=True):
         for key, by_m in rates.items():
             ms = [m for m in sorted(by_m, key=float) if by_m[m].get(col) and by_m[m][col]["n"]]
@@ -420,12 +437,13 @@ def plot_recovery(rates: dict[str, dict], out: Path) -> None:
             y = [100 * x["rate"] for x in r]
             err = [[max(0.0, v - 100 * x["lo"]) for v, x in zip(y, r, strict=True)],
                    [max(0.0, 100 * x["hi"] - v) for v, x in zip(y, r, strict=True)]]  # fmt: skip
-            ax.errorbar([float(m) for m in ms], y, yerr=err, marker="o", capsize=2, label=key.split(":", 1)[1])
+            row = key.split(":", 1)[1]
+            ax.errorbar([float(m) for m in ms], y, yerr=err, capsize=2, label=row, **recovery_style(row, policies))
         ax.set_title(col, fontsize=9)
         ax.set_xlabel("offset m [capture ranges]")
         ax.set_ylim(-3, 103)
     axes[0].set_ylabel("success [%]")
-    axes[-1].legend(fontsize=6)
+    axes[-1].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))  # beside the panels, off the lines
     fig.tight_layout()
     atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
