@@ -27,6 +27,12 @@ def test_a_clear_gain_is_supported_its_reverse_contradicted_and_a_tie_not_separa
     tie = got["STAIR / fluent > baseline / fluent"]
     assert tie["verdict"] == "not separable at this scale" and tie["trials_needed"] > 1000
     assert "STAIR / deliberate > baseline / deliberate" not in got  # its rows do not exist
+    assert "resample at a matched alignment budget > fluent" not in got
+    got = {c["claim"]: c for c in claims(_cells({
+        "baseline/deliberate": _trials(30, 50), "baseline/fluent": _trials(10, 50),
+        "resample_matched/fluent": _trials(25, 50)}))}  # fmt: skip
+    assert got["resample at a matched alignment budget > fluent"]["verdict"] == "supported"
+    assert got["deliberate > resample at a matched alignment budget"]["verdict"] == "not separable at this scale"
 
 
 def test_the_hard_easy_contrast_and_the_recovery_drop_are_bootstrapped():

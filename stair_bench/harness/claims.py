@@ -46,6 +46,7 @@ RATE_CLAIMS = [
         for data, label in DELIBERATE_DATA.items()
     ),
     ("resample > fluent", "resample/fluent", "baseline/fluent"),
+    ("resample at a matched alignment budget > fluent", "resample_matched/fluent", "baseline/fluent"),
     ("deliberate > resample", "baseline/deliberate", "resample/fluent"),
     # Sec. 4.4: resampling tuned to deliberate's alignment budget still trails it (coverage, not weight)
     ("deliberate > resample at a matched alignment budget", "baseline/deliberate", "resample_matched/fluent"),
