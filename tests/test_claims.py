@@ -242,7 +242,7 @@ def test_the_central_result_is_a_share_of_a_gain_and_needs_the_gain_first():
 
 def test_the_recovery_drop_is_tested_per_level_too_and_a_flat_floor_is_not_robustness():
     """Pooled, a level where deliberate holds up can hide behind one where it is at the floor;
-    each level is tested apart, at alpha / 3, and the smaller drop must end significantly higher."""
+    each level is tested apart, at alpha / (levels + 1), and the smaller drop must end significantly higher."""
     rec = {"baseline/deliberate": _trials(27, 40, "middle", m=0) + _trials(20, 40, "middle", m=2)
            + _trials(0, 40, "hard", m=0) + _trials(0, 40, "hard", m=2),
            "baseline/fluent": _trials(37, 40, "middle", m=0) + _trials(5, 40, "middle", m=2)

@@ -9,7 +9,7 @@ separable at this scale*, with the trials per row a two-proportion test would ne
 at the observed rates. The hard-vs-easy contrast is *not supported* where it holds only as a
 smaller loss (deliberate trailing fluent on hard tasks too): the paper claims a gain. Likewise
 the recovery drop where the deliberate row does not end above the fluent one at m = 2 (a floor
-falls less). The drop is tested pooled and per level, each level at alpha / levels: pooled, a
+falls less). The drop is tested pooled and per level, each level at alpha / (levels + 1): pooled, a
 level where the deliberate row holds up can hide behind one at its floor. The paper's central
 result, STAIR on fluent data recovering most of the deliberate gain, is a share of a difference:
 it is tested only where the deliberate gain itself is supported, and otherwise says it cannot be
@@ -103,18 +103,15 @@ def _verdict(p_for: float, p_against: float, alpha: float = ALPHA) -> str:
     return "not separable at this scale"
 
 
-def _on_common_tasks(a: list[dict], b: list[dict]) -> tuple[list[dict], list[dict], str]:
-    """Both rows' trials on the tasks both were evaluated on: a row of two tasks tested against
-    one of six would compare tasks, not data. The suffix, for the claim's name, says which."""
-    ka, kb = {t["task"] for t in a}, {t["task"] for t in b}
-    common = ka & kb
-    if common == ka == kb:
-        return a, b, ""
-    return (
-        [t for t in a if t["task"] in common],
-        [t for t in b if t["task"] in common],
-        f" [on {', '.join(sorted(common))}]",
-    )
+def _on_common_tasks(*rows: list[dict]) -> tuple:
+    """Each row's trials on the tasks all were evaluated on, then a suffix for the claim's name
+    that says which (empty where they all share every task): a row of two tasks tested against
+    one of six would compare tasks, not data."""
+    tasks = [{t["task"] for t in r} for r in rows]
+    common = set.intersection(*tasks)
+    if all(k == common for k in tasks):
+        return (*rows, "")
+    return (*([t for t in r if t["task"] in common] for r in rows), f" [on {', '.join(sorted(common))}]")
 
 
 def rate_claim(name: str, better: np.ndarray, worse: np.ndarray) -> dict[str, Any]:
@@ -150,12 +147,10 @@ def gain_recovered_claim(stair: list[dict], fluent: list[dict], deliberate: list
     """STAIR / fluent recovers most (> MOST) of the deliberate gain over baseline / fluent:
     (S - F) - MOST (D - F) > 0, bootstrapped, once D > F is itself supported (Fisher). None
     where the three rows share no task."""
-    common = {t["task"] for t in stair} & {t["task"] for t in fluent} & {t["task"] for t in deliberate}
-    if not common:
+    *trimmed, on = _on_common_tasks(stair, fluent, deliberate)
+    if not trimmed[0]:
         return None
-    on = "" if all({t["task"] for t in x} == common for x in (stair, fluent, deliberate)) else (
-        f" [on {', '.join(sorted(common))}]")  # fmt: skip
-    s, f, d = (_successes([t for t in x if t["task"] in common]) for x in (stair, fluent, deliberate))
+    s, f, d = (_successes(x) for x in trimmed)
     name = f"STAIR / fluent recovers most of the deliberate gain (the paper's central result){on}"
     gain = d.mean() - f.mean()
     p_gain = fisher_greater(int(d.sum()), len(d), int(f.sum()), len(f))
