@@ -569,3 +569,19 @@ def test_recovery_lines_pair_each_policy_by_colour_and_tell_data_by_line():
     assert (fl["linestyle"], de["linestyle"]) == ("-", "--")
     assert recovery_style("baseline/deliberate_random", pols)["linestyle"] == ":"
     assert recovery_style("scripted-fluent/fluent", pols)["color"] == "0.55"  # references in grey
+    # with the references among the names, as the report passes them: nine policies, nine colours
+    many = sorted(
+        [
+            "baseline",
+            "bc",
+            "bc_resample",
+            "resample",
+            "resample_matched",
+            "scripted-deliberate",
+            "scripted-fluent",
+            "stair",
+            "stair_state",
+        ]
+    )
+    colours = [recovery_style(f"{p}/fluent", many)["color"] for p in many if not p.startswith("scripted")]
+    assert len(set(colours)) == len(colours) and "C7" not in colours  # all distinct, none grey

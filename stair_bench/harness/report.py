@@ -405,6 +405,10 @@ def recovery_section(cells: dict[str, dict], out: Path | None) -> list[str]:
 DATA_LINES = {"fluent": "-", "deliberate": "--"}
 
 
+# tab10 without its grey (C7), which the scripted references wear
+POLICY_COLOURS = tuple(f"C{i}" for i in (0, 1, 2, 3, 4, 5, 6, 8, 9))
+
+
 def recovery_style(row: str, policies: list[str]) -> dict[str, Any]:
     """A recovery line's look ("policy/data"): one colour per policy (its place in `policies`),
     the line by data, so each policy's fluent and deliberate curves read as a pair."""
@@ -412,7 +416,9 @@ def recovery_style(row: str, policies: list[str]) -> dict[str, Any]:
     style = {"linestyle": DATA_LINES.get(data, ":"), "marker": "o" if data == "fluent" else "s"}
     if policy.startswith("scripted"):  # the references: thin and grey, behind the policies
         return {**style, "color": "0.55", "lw": 1.0, "markersize": 3, "zorder": 1}
-    return {**style, "color": f"C{policies.index(policy) % 10}", "lw": 1.5, "markersize": 4}
+    ours = [p for p in policies if not p.startswith("scripted")]
+    colour = POLICY_COLOURS[ours.index(policy) % len(POLICY_COLOURS)]
+    return {**style, "color": colour, "lw": 1.5, "markersize": 4}
 
 
 def plot_recovery(rates: dict[str, dict], out: Path) -> None:
