@@ -303,3 +303,57 @@ def test_a_bootstrap_p_of_zero_prints_as_a_bound():
            "baseline/fluent": _trials(20, 20, m=0) + _trials(0, 20, m=2)}  # fmt: skip
     rows = claims({}, _cells(rec))
     assert rows[0]["p"] == 0 and "| < 1e-04 |" in format_claims(rows)[2]
+
+
+def test_the_bootstrap_resamples_within_tasks():
+    """Each row runs fixed trials per task: a gap that holds task by task is not drowned by the
+    spread between an easy and a hard task (resampling the pool of both would give p ~ 0.09)."""
+    from stair_bench.harness.claims import bootstrap_claim, fisher_greater
+
+    a, b = [(20, 20), (2, 20)], [(16, 20), (0, 20)]  # 22/40 against 16/40
+    row = bootstrap_claim("a > b", [a, b], lambda x, y: x - y)
+    assert row["p"] < 0.02 and row["verdict"] == "supported"
+    assert fisher_greater(22, 40, 16, 40) > 0.1  # the pooled rate test cannot see it
+    assert bootstrap_claim("a > b", [a, b], lambda x, y: x - y) == row  # fixed seed
+
+
+def test_trials_needed_says_which_way_the_observed_gap_points():
+    from stair_bench.harness.claims import format_claims
+
+    got = {c["claim"]: c for c in claims(_cells({
+        "baseline/fluent": _trials(30, 100), "resample/fluent": _trials(27, 100),
+        "stair/fluent": _trials(33, 100)}))}  # fmt: skip
+    lines = "\n".join(format_claims(list(got.values())))
+    assert got["resample > fluent"]["needed_for"] == "contradict"
+    assert got["STAIR / fluent > baseline / fluent"]["needed_for"] == "support"
+    assert "trials per row to contradict it" in lines and "trials per row to support it" in lines
+    # continuity-corrected: more than the z-test's size, which leaves Fisher short of 80% power
+    assert trials_needed(0.5, 0.3) > 74
+
+
+def test_a_hard_task_gain_must_itself_be_significant():
+    """A large contrast made by a loss on easy tasks, with a hard-task gain too small to tell
+    (7/50 against 5/50), is not the larger gain on hard tasks the paper claims."""
+    rows = {"baseline/deliberate": _trials(7, 50, "hard") + _trials(10, 50, "easy"),
+            "baseline/fluent": _trials(5, 50, "hard") + _trials(40, 50, "easy")}  # fmt: skip
+    got = next(c for c in claims(_cells(rows)) if c["claim"].startswith("deliberate gain larger"))
+    assert got["p"] < 1e-3 and got["verdict"].startswith("not supported: deliberate is not significantly above")
+
+
+def test_a_seed_without_a_hand_over_is_no_policy_failure(tmp_path):
+    """Where the scripted plan fails before the hand-over the policy never acts: that seed is
+    counted apart, not as a failed trial, in the results table and in the report's cells."""
+    import json
+
+    from stair_bench.harness.recovery import _no_handover, recovery_table
+    from stair_bench.harness.report import collect
+
+    _results(tmp_path / "r", "baseline", "fluent", {"stack_bowls": 3}, 4, "recovery")
+    path = tmp_path / "r" / "results_recovery.json"
+    res = json.loads(path.read_text())
+    res["trials"].append(_no_handover("stack_bowls", "easy", 10**9 + 9, 2, RuntimeError("grasp slipped")))
+    path.write_text(json.dumps(res))
+    table = recovery_table(res["trials"])
+    assert table["no_handover"] == 1 and table["per_task"]["stack_bowls"]["2"]["trials"] == 4
+    (cell,) = collect(tmp_path, "results_recovery.json").values()
+    assert len(cell["trials"]) == 8 and cell["no_handover"] == 1

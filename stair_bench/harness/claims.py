@@ -3,14 +3,19 @@
 Each claim compares rows of one profile (cells "profile:policy/data", as `report` pools them):
 two success rates by Fisher's exact test, one-sided in the claim's direction; a difference of
 differences (the deliberate gain on hard against easy tasks; the recovery drop from m = 0 to 2)
-by a bootstrap over trials (10,000 resamples, fixed seed). Verdicts at alpha = 0.05: *supported*
+by a bootstrap over trials (10,000 resamples, fixed seed), resampled within each task: every
+row runs a fixed number of trials per task, so a resample keeps that design (one that mixed the
+tasks would add their spread in difficulty to the noise). Verdicts at alpha = 0.05: *supported*
 (the claim's direction), *contradicted* (the opposite direction, tested the same way), or *not
-separable at this scale*, with the trials per row a two-proportion test would need for 80% power
-at the observed rates. The hard-vs-easy contrast is *not supported* where it holds only as a
-smaller loss (deliberate trailing fluent on hard tasks too): the paper claims a gain. Likewise
-the recovery drop where the deliberate row does not end above the fluent one at m = 2 (a floor
-falls less). The drop is tested pooled and per level, each level at alpha / (levels + 1): pooled, a
-level where the deliberate row holds up can hide behind one at its floor. The paper's central
+separable at this scale*, with the trials per row that Fisher's test would need for 80% power
+if the observed rates held (Fleiss' formula with continuity correction), and which way that
+would go (to support the claim, or to contradict it). The hard-vs-easy contrast is *not
+supported* unless deliberate is also significantly above fluent on the hard tasks (Fisher):
+a smaller loss is not the gain the paper claims. Likewise the recovery drop where the
+deliberate row does not end significantly above the fluent one at m = 2 (a floor falls less).
+The drop is the claim's test pooled over the tasks, at alpha; the levels are exploratory
+beside it, each at alpha / (levels + 1): pooled, a level where the deliberate row holds up can
+hide behind one at its floor. The paper's central
 result, STAIR on fluent data recovering most of the deliberate gain, is a share of a difference:
 it is tested only where the deliberate gain itself is supported, and otherwise says it cannot be
 (a share of no gain has no meaning).
@@ -76,6 +81,17 @@ def _successes(trials: list[dict], levels: tuple[str, ...] | None = None) -> np.
     return np.array([bool(t["success"]) for t in trials if levels is None or t["level"] in levels], dtype=float)
 
 
+Strata = list[tuple[int, int]]  # (successes, trials) per task: what a bootstrap resamples within
+
+
+def _strata(trials: list[dict], levels: tuple[str, ...] | None = None) -> Strata:
+    by_task: dict[str, list[bool]] = {}
+    for t in trials:
+        if levels is None or t["level"] in levels:
+            by_task.setdefault(t["task"], []).append(bool(t["success"]))
+    return [(sum(v), len(v)) for _, v in sorted(by_task.items())]
+
+
 def fisher_greater(k1: int, n1: int, k2: int, n2: int) -> float:
     """One-sided p-value that rate 1 > rate 2 (Fisher's exact test)."""
     from scipy.stats import fisher_exact
@@ -84,15 +100,17 @@ def fisher_greater(k1: int, n1: int, k2: int, n2: int) -> float:
 
 
 def trials_needed(p1: float, p2: float, alpha: float = ALPHA, power: float = 0.8) -> int | None:
-    """Trials per row for a one-sided two-proportion z-test to separate p1 from p2."""
+    """Trials per row for a one-sided test to separate p1 from p2 with `power`: Fleiss' formula
+    with continuity correction, which tracks Fisher's exact test (the uncorrected z-test size
+    leaves Fisher's power at 0.74-0.77 where 0.8 is asked)."""
     if p1 == p2:
         return None
     from scipy.stats import norm
 
-    za, zb = norm.ppf(1 - alpha), norm.ppf(power)
+    za, zb, d = norm.ppf(1 - alpha), norm.ppf(power), abs(p1 - p2)
     pbar = (p1 + p2) / 2
-    n = (za * math.sqrt(2 * pbar * (1 - pbar)) + zb * math.sqrt(p1 * (1 - p1) + p2 * (1 - p2))) ** 2 / (p1 - p2) ** 2
-    return math.ceil(n)
+    n = (za * math.sqrt(2 * pbar * (1 - pbar)) + zb * math.sqrt(p1 * (1 - p1) + p2 * (1 - p2))) ** 2 / d**2
+    return math.ceil(n / 4 * (1 + math.sqrt(1 + 4 / (n * d))) ** 2)
 
 
 def _verdict(p_for: float, p_against: float, alpha: float = ALPHA) -> str:
@@ -121,21 +139,24 @@ def rate_claim(name: str, better: np.ndarray, worse: np.ndarray) -> dict[str, An
            "p": p_for, "verdict": _verdict(p_for, p_against)}  # fmt: skip
     if out["verdict"].startswith("not"):
         out["trials_needed"] = trials_needed(k1 / n1, k2 / n2)
+        out["needed_for"] = "support" if k1 / n1 > k2 / n2 else "contradict"  # where the observed gap points
     return out
 
 
-def bootstrap_claim(
-    name: str, samples: list[np.ndarray], contrast, seed: int = 0, alpha: float = ALPHA
-) -> dict[str, Any]:
-    """P(contrast <= 0) under resampling each row's trials: the one-sided p of contrast > 0."""
+def bootstrap_claim(name: str, groups: list[Strata], contrast, seed: int = 0, alpha: float = ALPHA) -> dict[str, Any]:
+    """P(contrast <= 0) under resampling each group's trials within each of its tasks: the
+    one-sided p of contrast > 0. Resampling n 0/1 outcomes with k successes is a binomial
+    draw of (n, k / n), so each task's resampled count is drawn at once."""
     rng = np.random.default_rng(seed)
-    samples = [np.sort(s) for s in samples]  # the p-value depends on the trials, not on their order
-    observed = contrast(*[s.mean() for s in samples])
-    draws = np.empty(BOOTSTRAP)
-    for b in range(BOOTSTRAP):
-        draws[b] = contrast(*[rng.choice(s, len(s)).mean() for s in samples])
+    rates, observed = [], []
+    for strata in groups:
+        total = sum(n for _, n in strata)
+        rates.append(sum(rng.binomial(n, k / n, BOOTSTRAP) for k, n in strata) / total)
+        observed.append(sum(k for k, _ in strata) / total)
+    draws = contrast(*rates)
+    observed = contrast(*observed)
     p_for, p_against = float((draws <= 0).mean()), float((draws >= 0).mean())
-    return {"claim": name, "a": f"{observed:+.3f}", "b": "", "test": "bootstrap over trials", "p": p_for,
+    return {"claim": name, "a": f"{observed:+.3f}", "b": "", "test": "bootstrap over trials within tasks", "p": p_for,
             "verdict": _verdict(p_for, p_against, alpha)}  # fmt: skip
 
 
@@ -151,6 +172,7 @@ def gain_recovered_claim(stair: list[dict], fluent: list[dict], deliberate: list
     if not trimmed[0]:
         return None
     s, f, d = (_successes(x) for x in trimmed)
+    groups = [_strata(x) for x in trimmed]
     name = f"STAIR / fluent recovers most of the deliberate gain (the paper's central result){on}"
     gain = d.mean() - f.mean()
     p_gain = fisher_greater(int(d.sum()), len(d), int(f.sum()), len(f))
@@ -160,7 +182,7 @@ def gain_recovered_claim(stair: list[dict], fluent: list[dict], deliberate: list
                 "p": None, "verdict": f"not testable as framed: {why}, so there is no gain to share out "
                 f"(baseline / deliberate {int(d.sum())}/{len(d)}, / fluent {int(f.sum())}/{len(f)}, "
                 f"Fisher p = {p_gain:.2g})"}  # fmt: skip
-    row = bootstrap_claim(name, [s, f, d], lambda s_, f_, d_: (s_ - f_) - MOST * (d_ - f_))
+    row = bootstrap_claim(name, groups, lambda s_, f_, d_: (s_ - f_) - MOST * (d_ - f_))
     row["a"] = f"{(s.mean() - f.mean()) / gain:.2f} of the gain ({s.mean():.2f} vs {f.mean():.2f} to {d.mean():.2f})"
     return row
 
@@ -184,11 +206,14 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
             if all(len(p) for p in parts):
                 name = f"{label} gain larger on hard than on easy tasks{on}"
                 gain = lambda dh, fh, de, fe: (dh - fh) - (de - fe)  # noqa: E731
-                row = bootstrap_claim(name, parts, gain)
+                row = bootstrap_claim(name, [_strata(x, (lv,)) for lv in ("hard", "easy") for x in (d, f)], gain)
                 hard, easy = parts[0].mean() - parts[1].mean(), parts[2].mean() - parts[3].mean()
                 row["a"] = f"{row['a']} (hard {hard:+.2f}, easy {easy:+.2f})"
-                if row["verdict"] == "supported" and hard <= 0:  # a smaller loss is not a larger gain
-                    row["verdict"] = "not supported: deliberate gains nothing on hard tasks (a smaller loss only)"
+                (kd, nd), (kf, nf) = ((int(x.sum()), len(x)) for x in parts[:2])
+                if row["verdict"] == "supported" and (p := fisher_greater(kd, nd, kf, nf)) >= ALPHA:
+                    # a smaller loss, or a gain too small to tell, is not the larger gain claimed
+                    what = "gains nothing" if hard <= 0 else "is not significantly above fluent"
+                    row["verdict"] = f"not supported: deliberate {what} on hard tasks (Fisher p = {p:.2g})"
                 out.append({"profile": profile, **row})
         if all(r in rows for r in ("stair/fluent", "baseline/fluent", "baseline/deliberate")):
             row = gain_recovered_claim(rows["stair/fluent"], rows["baseline/fluent"], rows["baseline/deliberate"])
@@ -204,8 +229,9 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
                 continue
             d, f, on = _on_common_tasks(d, f)
             levels = sorted({t["level"] for t in d} & {t["level"] for t in f}, key=LEVELS.index)
-            # the pool, then each level apart where there are several: exploratory, Bonferroni over
-            # the pool and the levels together, so the family's false "supported" stays <= alpha
+            # the pool (the claim's test, at alpha), then each level apart where there are several:
+            # exploratory, each at alpha / (levels + 1), so that the levels together keep a false
+            # "supported" below alpha
             for lv in [None, *(levels if len(levels) > 1 else [])]:
                 row = _recovery_drop(d, f, lv, ALPHA if lv is None else ALPHA / (len(levels) + 1))
                 if row:
@@ -220,15 +246,16 @@ def _recovery_drop(d: list[dict], f: list[dict], level: str | None, alpha: float
     bootstrapped. A smaller drop is robustness only where that row also ends significantly
     higher at m = 2 (Fisher): otherwise it is a floor's flatness, either way round."""
     lv = None if level is None else (level,)
-    parts = [_successes([t for t in x if t["m"] == m], lv) for x in (d, f) for m in (0, 2)]
+    at = [[t for t in x if t["m"] == m] for x in (d, f) for m in (0, 2)]
+    parts = [_successes(x, lv) for x in at]
     if not all(len(p) for p in parts):
         return None
     less = lambda d0, d2, f0, f2: (f0 - f2) - (d0 - d2)  # noqa: E731
-    row = bootstrap_claim("", parts, less, alpha=alpha)
+    row = bootstrap_claim("", [_strata(x, lv) for x in at], less, alpha=alpha)
     d0, d2, f0, f2 = (x.mean() for x in parts)
     row["a"] = f"{row['a']} (deliberate {d0:.2f} to {d2:.2f}, fluent {f0:.2f} to {f2:.2f})"
     if level is not None:
-        row["test"] += f" (exploratory, alpha {alpha:.3g}: the pool and each level)"
+        row["test"] += f" (exploratory, each level at alpha {alpha:.3g})"
     (kd, nd), (kf, nf) = ((int(x.sum()), len(x)) for x in (parts[1], parts[3]))
     if row["verdict"] == "supported" and (p := fisher_greater(kd, nd, kf, nf)) >= alpha:
         row["verdict"] = (
@@ -247,7 +274,8 @@ def format_claims(rows: list[dict[str, Any]]) -> list[str]:
         return ["No claim has both of its rows evaluated yet."]
     lines = ["| profile | claim | a | b | test | p (one-sided) | verdict |", "|---|---|---|---|---|---|---|"]
     for r in rows:
-        verdict = r["verdict"] + (f" (~{r['trials_needed']} trials per row)" if r.get("trials_needed") else "")
+        need = r.get("trials_needed")
+        verdict = r["verdict"] + (f" (~{need} trials per row to {r['needed_for']} it)" if need else "")
         p = "-" if r["p"] is None else f"{r['p']:.3g}"  # None: no test was run (its premise failed)
         if r["p"] == 0 and r["test"].startswith("bootstrap"):
             p = f"< {1 / BOOTSTRAP:.0e}"  # no resample crossed zero

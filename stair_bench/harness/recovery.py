@@ -190,9 +190,12 @@ def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, pro
 
 
 def recovery_table(results: list[dict]) -> dict:
-    """Success per offset m: per task, per level and overall (the recovery curves)."""
+    """Success per offset m: per task, per level and overall (the recovery curves). Seeds whose
+    scripted plan failed before the hand-over gave the policy no trial: counted apart."""
+    missed = [r for r in results if "handover_failed" in r]
+    results = [r for r in results if "handover_failed" not in r]
     offsets = sorted({r["m"] for r in results})
-    out: dict = {"offsets": offsets, "per_task": {}, "per_level": {}, "overall": {}}
+    out: dict = {"offsets": offsets, "per_task": {}, "per_level": {}, "overall": {}, "no_handover": len(missed)}
     for m in offsets:
         rows = [r for r in results if r["m"] == m]
         t = table(rows)

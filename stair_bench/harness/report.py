@@ -55,7 +55,10 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
             res = json.loads(path.read_text())
             check_results(res)
             key = f"{res['profile']}:{res['policy']}/{data_label(res, path.parent)}"
-            trials = res["trials"]
+            # a recovery seed whose scripted plan failed before the hand-over gave the policy no
+            # trial (the same seed fails for every row): not a policy failure, so not counted
+            trials = [t for t in res["trials"] if "handover_failed" not in t]
+            no_handover = len(res["trials"]) - len(trials)
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
             reason = "not UTF-8 text" if isinstance(e, UnicodeDecodeError) else str(e)
             raise ConfigError(f"{path}: not a stair-bench results file ({reason}); rerun `stair-bench eval`") from None
@@ -63,6 +66,7 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
             key, {"trials": [], "runs": [], "data_files": set(), "train_steps": set(), "compute": []}
         )
         cell["trials"] += trials
+        cell["no_handover"] = cell.get("no_handover", 0) + no_handover
         tasks = sorted({t["task"] for t in trials})
         cell["compute"].append({**res.get("compute", {}), "trials": len(trials), "tasks": tasks})
         cell["runs"].append(str(path.parent))
