@@ -357,3 +357,19 @@ def test_a_seed_without_a_hand_over_is_no_policy_failure(tmp_path):
     assert table["no_handover"] == 1 and table["per_task"]["stack_bowls"]["2"]["trials"] == 4
     (cell,) = collect(tmp_path, "results_recovery.json").values()
     assert len(cell["trials"]) == 8 and cell["no_handover"] == 1
+
+
+def test_the_recovery_drop_compares_the_tasks_both_rows_ran_at_both_offsets():
+    """A partial deliberate row (open_lock rolled out at m = 0 only) is tested on stack_bowls
+    alone, and the claim says so: its m = 0 and m = 2 must cover the same tasks."""
+
+    def trials(task: str, level: str, k: int, m: int) -> list[dict]:
+        return [{**t, "task": task} for t in _trials(k, 20, level, m)]
+
+    rec = {"baseline/deliberate": trials("stack_bowls", "easy", 18, 0) + trials("stack_bowls", "easy", 17, 2)
+           + trials("open_lock", "hard", 0, 0),
+           "baseline/fluent": trials("stack_bowls", "easy", 18, 0) + trials("stack_bowls", "easy", 4, 2)
+           + trials("open_lock", "hard", 10, 0) + trials("open_lock", "hard", 10, 2)}  # fmt: skip
+    (got,) = claims({}, _cells(rec))
+    assert got["claim"].endswith("[on stack_bowls]")
+    assert "deliberate 0.90 to 0.85, fluent 0.90 to 0.20" in got["a"] and got["verdict"] == "supported"

@@ -227,7 +227,13 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
             d, f = rows.get(f"{policy}/{data}"), rows.get(f"{policy}/fluent")
             if not d or not f:
                 continue
-            d, f, on = _on_common_tasks(d, f)
+            # the tasks both rows ran at both offsets: a task missing at m = 2 in either row
+            # (a partial run) would otherwise sit in one end of the drop and not the other
+            keep = set.intersection(*({t["task"] for t in x if t["m"] == m} for x in (d, f) for m in (0, 2)))
+            if not keep:
+                continue
+            on = "" if keep == {t["task"] for t in d + f} else f" [on {', '.join(sorted(keep))}]"
+            d, f = ([t for t in x if t["task"] in keep] for x in (d, f))
             levels = sorted({t["level"] for t in d} & {t["level"] for t in f}, key=LEVELS.index)
             # the pool (the claim's test, at alpha), then each level apart where there are several:
             # exploratory, each at alpha / (levels + 1), so that the levels together keep a false
