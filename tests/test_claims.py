@@ -328,7 +328,7 @@ def test_trials_needed_says_which_way_the_observed_gap_points():
     assert got["STAIR / fluent > baseline / fluent"]["needed_for"] == "support"
     assert "trials per row to contradict it" in lines and "trials per row to support it" in lines
     # continuity-corrected: more than the z-test's size, which leaves Fisher short of 80% power
-    assert trials_needed(0.5, 0.3) > 74
+    assert trials_needed(0.5, 0.3) == 83  # exact Fisher power at 83 per row: 0.80 (at the z-test's 74: 0.77)
 
 
 def test_a_hard_task_gain_must_itself_be_significant():
@@ -357,6 +357,15 @@ def test_a_seed_without_a_hand_over_is_no_policy_failure(tmp_path):
     assert table["no_handover"] == 1 and table["per_task"]["stack_bowls"]["2"]["trials"] == 4
     (cell,) = collect(tmp_path, "results_recovery.json").values()
     assert len(cell["trials"]) == 8 and cell["no_handover"] == 1
+    # the count survives publishing and reloading, and the report prints it
+    from stair_bench.harness.published import load_rows, rows_record
+    from stair_bench.harness.report import recovery_section
+
+    (tmp_path / "rows.json").write_text(json.dumps(rows_record({}, {"state:baseline/fluent": cell})))
+    _, back = load_rows(tmp_path / "rows.json")
+    assert back["state:baseline/fluent"]["no_handover"] == 1 and len(back["state:baseline/fluent"]["trials"]) == 8
+    text = "\n".join(recovery_section(back, None))
+    assert "hand-over (no trial, not counted above): state:baseline/fluent 1." in text
 
 
 def test_the_recovery_drop_compares_the_tasks_both_rows_ran_at_both_offsets():

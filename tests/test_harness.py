@@ -569,7 +569,7 @@ def test_recovery_lines_pair_each_policy_by_colour_and_tell_data_by_line():
     assert (fl["linestyle"], de["linestyle"]) == ("-", "--")
     assert recovery_style("baseline/deliberate_random", pols)["linestyle"] == ":"
     assert recovery_style("scripted-fluent/fluent", pols)["color"] == "0.55"  # references in grey
-    # with the references among the names, as the report passes them: nine policies, nine colours
+    # with the references among the names, as the report passes them: seven policies, seven colours
     many = sorted(
         [
             "baseline",

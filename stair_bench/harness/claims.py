@@ -5,7 +5,9 @@ two success rates by Fisher's exact test, one-sided in the claim's direction; a 
 differences (the deliberate gain on hard against easy tasks; the recovery drop from m = 0 to 2)
 by a bootstrap over trials (10,000 resamples, fixed seed), resampled within each task: every
 row runs a fixed number of trials per task, so a resample keeps that design (one that mixed the
-tasks would add their spread in difficulty to the noise). Verdicts at alpha = 0.05: *supported*
+tasks would add their spread in difficulty to the noise). A task at 0/n or n/n resamples to
+itself and adds no noise, so near a floor the bootstrap is optimistic; the verdicts there rest
+on the Fisher gates below. Verdicts at alpha = 0.05: *supported*
 (the claim's direction), *contradicted* (the opposite direction, tested the same way), or *not
 separable at this scale*, with the trials per row that Fisher's test would need for 80% power
 if the observed rates held (Fleiss' formula with continuity correction), and which way that
@@ -14,8 +16,9 @@ supported* unless deliberate is also significantly above fluent on the hard task
 a smaller loss is not the gain the paper claims. Likewise the recovery drop where the
 deliberate row does not end significantly above the fluent one at m = 2 (a floor falls less).
 The drop is the claim's test pooled over the tasks, at alpha; the levels are exploratory
-beside it, each at alpha / (levels + 1): pooled, a level where the deliberate row holds up can
-hide behind one at its floor. The paper's central
+beside it, each at alpha / (levels + 1), as if the pool were one more test of their family
+(the split was added after the pooled result was seen): pooled, a level where the deliberate
+row holds up can hide behind one at its floor. The paper's central
 result, STAIR on fluent data recovering most of the deliberate gain, is a share of a difference:
 it is tested only where the deliberate gain itself is supported, and otherwise says it cannot be
 (a share of no gain has no meaning).

@@ -56,6 +56,8 @@ def rows_record(cells: dict[str, dict], recovery: dict[str, dict]) -> dict[str, 
             rows.append({"profile": profile, "policy": policy, "data": data, "protocol": protocol,
                          "source": c.get("published") or ", ".join(sorted(c["runs"])),
                          "tasks": _counts(c["trials"], protocol == "recovery")})  # fmt: skip
+            if c.get("no_handover"):  # seeds that gave no trial: kept, so a reader sees them
+                rows[-1]["no_handover"] = c["no_handover"]
     return {"format": ROWS_FORMAT, "rows": rows}
 
 
@@ -119,8 +121,12 @@ def load_rows(path: str | Path) -> tuple[dict[str, dict], dict[str, dict]]:
         group = full if protocol == "full" else recovery
         if key in group:
             raise ConfigError(f"{where}: {key} ({protocol}) appears twice")
+        missed = row.get("no_handover", 0)
+        if not isinstance(missed, int) or isinstance(missed, bool) or missed < 0:
+            raise ConfigError(f"{where}: no_handover {json.dumps(missed)} is not a count of seeds")
         group[key] = {"trials": trials, "runs": [], "data_files": set(), "train_steps": {None}, "compute": [],
-                      "encoder": None, "published": f"{row.get('source', '?')} (via {path.name})"}  # fmt: skip
+                      "encoder": None, "published": f"{row.get('source', '?')} (via {path.name})",
+                      "no_handover": missed}  # fmt: skip
     return full, recovery
 
 

@@ -398,6 +398,9 @@ def recovery_section(cells: dict[str, dict], out: Path | None) -> list[str]:
                     lines.append(f"| {key} | {task} | " + " | ".join(_fmt(by_m.get(m, {}).get(task)) for m in offsets)
                                  + " |")  # fmt: skip
         lines.append("")
+    missed = {key: c["no_handover"] for key, c in sorted(cells.items()) if c.get("no_handover")}
+    lines += [f"Seeds whose scripted plan failed before the hand-over (no trial, not counted above): "
+              f"{', '.join(f'{k} {n}' for k, n in missed.items()) if missed else 'none'}.", ""]  # fmt: skip
     if out is not None:
         plot_recovery(rates, out / "recovery.png")
         lines += ["![Recovery curves](recovery.png)", ""]
