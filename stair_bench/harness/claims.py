@@ -232,11 +232,10 @@ def claims(cells: dict[str, dict], recovery: dict[str, dict] | None = None) -> l
                 continue
             # the tasks both rows ran at both offsets: a task missing at m = 2 in either row
             # (a partial run) would otherwise sit in one end of the drop and not the other
-            keep = set.intersection(*({t["task"] for t in x if t["m"] == m} for x in (d, f) for m in (0, 2)))
-            if not keep:
+            *at, on = _on_common_tasks(*([t for t in x if t["m"] == m] for x in (d, f) for m in (0, 2)))
+            if not at[0]:
                 continue
-            on = "" if keep == {t["task"] for t in d + f} else f" [on {', '.join(sorted(keep))}]"
-            d, f = ([t for t in x if t["task"] in keep] for x in (d, f))
+            d, f = at[0] + at[1], at[2] + at[3]
             levels = sorted({t["level"] for t in d} & {t["level"] for t in f}, key=LEVELS.index)
             # the pool (the claim's test, at alpha), then each level apart where there are several:
             # exploratory, each at alpha / (levels + 1), so that the levels together keep a false

@@ -189,13 +189,19 @@ def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, pro
     return {"task": task, "level": env.task.level, "seed": seed, **out, "protocol": "recovery", **record}
 
 
+def policy_trials(results: list[dict]) -> tuple[list[dict], int]:
+    """The trials a policy acted in, and how many seeds gave it none: where the scripted plan
+    failed before the hand-over (the same seed for every row) there is no policy failure to count."""
+    trials = [r for r in results if "handover_failed" not in r]
+    return trials, len(results) - len(trials)
+
+
 def recovery_table(results: list[dict]) -> dict:
-    """Success per offset m: per task, per level and overall (the recovery curves). Seeds whose
-    scripted plan failed before the hand-over gave the policy no trial: counted apart."""
-    missed = [r for r in results if "handover_failed" in r]
-    results = [r for r in results if "handover_failed" not in r]
+    """Success per offset m: per task, per level and overall (the recovery curves); seeds
+    without a hand-over counted apart (`policy_trials`)."""
+    results, missed = policy_trials(results)
     offsets = sorted({r["m"] for r in results})
-    out: dict = {"offsets": offsets, "per_task": {}, "per_level": {}, "overall": {}, "no_handover": len(missed)}
+    out: dict = {"offsets": offsets, "per_task": {}, "per_level": {}, "overall": {}, "no_handover": missed}
     for m in offsets:
         rows = [r for r in results if r["m"] == m]
         t = table(rows)

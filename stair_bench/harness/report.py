@@ -45,6 +45,8 @@ def paper_results() -> dict[str, Any]:
 def collect(runs_dir: str | Path, name: str = "results.json", required: bool = True) -> dict[str, dict[str, Any]]:
     """Cells keyed "profile:policy/data": pooled trials, runs, data files, results paths (of
     every `name` below runs_dir: results.json, or the recovery protocol's results_recovery.json)."""
+    from stair_bench.harness.recovery import policy_trials
+
     runs_dir = Path(runs_dir)
     paths = sorted(runs_dir.rglob(name))
     if not paths and required:
@@ -55,10 +57,7 @@ def collect(runs_dir: str | Path, name: str = "results.json", required: bool = T
             res = json.loads(path.read_text())
             check_results(res)
             key = f"{res['profile']}:{res['policy']}/{data_label(res, path.parent)}"
-            # a recovery seed whose scripted plan failed before the hand-over gave the policy no
-            # trial (the same seed fails for every row): not a policy failure, so not counted
-            trials = [t for t in res["trials"] if "handover_failed" not in t]
-            no_handover = len(res["trials"]) - len(trials)
+            trials, no_handover = policy_trials(res["trials"])
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
             reason = "not UTF-8 text" if isinstance(e, UnicodeDecodeError) else str(e)
             raise ConfigError(f"{path}: not a stair-bench results file ({reason}); rerun `stair-bench eval`") from None
