@@ -8,7 +8,10 @@ view. Two hand-over parts fall short by geometry, and a strict xfail keeps that 
 the coin is pinched by its faces, so a camera above the fingers sees it edge-on (~25 px), and
 the pen is held coaxially by the other gripper, behind the cap. Small objects (the 25 mm coin,
 the cap, the key and their stands) cover 2-5 px of a 64 px primary view that frames all six
-tasks' workspace; at the paper profile's 128 px each covers >= 6 px.
+tasks' workspace; at the paper profile's 128 px each covers >= 6 px. At reset half of each
+wrist view should show the table or the objects; at Menagerie's home pose the objects lie under
+the wrist and the views show 7% (a retracted start pose would give 93%: README, "Cameras").
+Each shortfall is a strict xfail, so the day it is met the marker has to go.
 """
 
 from __future__ import annotations
@@ -49,6 +52,24 @@ def test_primary_view_shows_every_task_object_at_reset(rows):
     for task, row in rows.items():
         pixels = row["reset"]["primary"]["pixels"]
         assert min(pixels.values()) >= 1, (task, pixels)  # every object in the frame at 64 px
+
+
+SMALL_AT_64 = {"insert_pen_cap", "coin_into_safe", "open_lock"}  # the cap, the coin, the key
+
+
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_every_task_object_covers_six_pixels_of_the_primary_view_at_64(rows, task, request):
+    if task in SMALL_AT_64:
+        request.applymarker(pytest.mark.xfail(strict=True, reason="one frame for six tasks (module docstring)"))
+    pixels = rows[task]["reset"]["primary"]["pixels"]
+    assert min(pixels.values()) >= 6, pixels
+
+
+@pytest.mark.xfail(strict=True, reason="Menagerie's home pose: the objects lie under the wrist (README, Cameras)")
+@pytest.mark.parametrize("task", ["stack_bowls", "open_lock"])
+def test_half_of_each_wrist_view_shows_the_table_or_objects_at_reset(rows, task):
+    filled = [rows[task]["reset"][f"{side}_wrist"]["filled"] for side in ("left", "right")]
+    assert min(filled) >= 0.5, filled
 
 
 @pytest.mark.parametrize("task", ["coin_into_safe", "open_lock"])
