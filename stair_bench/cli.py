@@ -10,6 +10,7 @@ from pathlib import Path
 
 from stair_bench.demos.styles import STYLES
 from stair_bench.errors import ConfigError, StairBenchError
+from stair_bench.provenance import DEFAULT_THREADS
 
 
 def _task_rows() -> list[dict[str, object]]:
@@ -156,7 +157,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     from stair_bench.harness.train import train_row
 
     out, data_dir = _folders(args)
-    for run in train_row(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed):
+    for run in train_row(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed,
+                         threads=args.threads):  # fmt: skip
         print(f"trained {run}")
 
 
@@ -180,7 +182,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
         path = evaluate_scripted(style, task_names(args.tasks), trials, offsets, args.out, args.workers)
     else:
         path = evaluate(args.checkpoint, args.trials, args.device, args.video, workers=args.workers,
-                        execution=args.execution, protocol=args.protocol, offsets=offsets)  # fmt: skip
+                        execution=args.execution, protocol=args.protocol, offsets=offsets,
+                        threads=args.threads)  # fmt: skip
     print(format_table(json.loads(path.read_text())))
     print(f"wrote {path}")
 
@@ -192,10 +195,12 @@ def cmd_run(args: argparse.Namespace) -> None:
     from stair_bench.harness.train import train_row
 
     out, data_dir = _folders(args)
-    runs = train_row(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed)
+    runs = train_row(args.policy, args.data, args.tasks, args.profile, out, data_dir, args.device, args.seed,
+                     threads=args.threads)  # fmt: skip
     for run in runs:  # one per task with a per-task profile
-        # one rollout per core (each with one torch thread); the trials do not depend on it
-        path = evaluate(run, None, args.device, workers=1 if args.profile.startswith("smoke") else default_workers())
+        # one rollout per core (each with --threads torch threads); the trials do not depend on how many
+        path = evaluate(run, None, args.device, workers=1 if args.profile.startswith("smoke") else default_workers(),
+                        threads=args.threads)  # fmt: skip
         print(format_table(json.loads(path.read_text())))
         print(f"wrote {path}")
         # what the row's model does with its inputs (STAIR: its condition), beside its success (report)
@@ -233,6 +238,9 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", help="demo files go to DATA_DIR/<profile>/ (default: data, or OUT/data with --out)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--seed", type=int, default=0, help="the run's seed (weights, sampling, noise)")
+    p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+                   help="torch threads for training and for each rollout (part of the run: another count "
+                   "trains another policy)")  # fmt: skip
 
 
 def _folders(args: argparse.Namespace) -> tuple[str, str]:
@@ -285,6 +293,43 @@ def cmd_bench(args: argparse.Namespace) -> None:
     print(json.dumps(results, indent=2) if args.json else format_bench(results))
 
 
+def cmd_study(args: argparse.Namespace) -> None:
+    from stair_bench.study.spec import load_study
+
+    if args.study_command == "run":
+        from stair_bench.study import ledger
+        from stair_bench.study.runner import format_plan, plan, run_study
+
+        study = load_study(args.file)
+        out = Path(args.out)
+        path = Path(args.ledger) if args.ledger else out / "ledger.jsonl"
+        if args.dry_run:
+            from stair_bench.study.costs import estimate
+
+            todo, have = plan(study, path, args.only)
+            records = ledger.read(path) if path.exists() else []
+            costs, source = estimate(todo, records)
+            print(format_plan(study, todo, have, costs, source))
+            return
+        res = run_study(study, out, args.executor, args.workers, args.address, args.only, path,
+                        progress=not args.quiet)  # fmt: skip
+        print(f"study {study.name}: {res['run']} cells run, {res['skipped']} already in {res['ledger']}")
+        if res["failed"]:
+            raise ConfigError(f"{len(res['failed'])} cells failed (the others are in the ledger): {res['failed'][0]}")
+    elif args.study_command == "merge":
+        from stair_bench.study.ledger import merge
+
+        n, dropped = merge(args.ledgers, args.out)
+        print(f"wrote {args.out} ({n} records; {dropped} duplicates dropped)")
+    elif args.study_command == "report":
+        from stair_bench.study.report import publish, study_report
+
+        path, _ = study_report(args.ledgers, args.out)
+        print(f"wrote {path}")
+        if args.publish:
+            print(f"published {publish(args.ledgers)} and the README's results")
+
+
 class _Help(argparse.HelpFormatter):
     """Help that shows an option's default where it has one and its text does not say it."""
 
@@ -332,6 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto")
     p.add_argument("--video", action="store_true", help="also write an mp4 per trial")
     p.add_argument("--workers", type=int, default=1, help="processes sharing the trials")
+    p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+                   help="torch threads per rollout process (the trials depend on it)")  # fmt: skip
     p.add_argument(
         "--execution",
         default="receding",
@@ -404,6 +451,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_view)
+
+    p = sub.add_parser("study", help="run a study file's cells into a ledger, merge ledgers, report from them")
+    study = p.add_subparsers(dest="study_command", required=True)
+    add_study = study.add_parser
+    study.add_parser = lambda *a, **k: add_study(*a, formatter_class=_Help, **k)  # type: ignore[method-assign]
+    q = study.add_parser("run", help="train and evaluate every cell (row x task group x training seed) not in the "
+                         "ledger")  # fmt: skip
+    q.add_argument("file", metavar="FILE", help="a study file (studies/paper.toml, ablations.toml, smoke.toml)")
+    q.add_argument("--out", required=True, help="runs, demos and the ledger go here")
+    q.add_argument("--ledger", help="the ledger to resume and append to (default: OUT/ledger.jsonl)")
+    q.add_argument("--executor", default="local", help="local (processes here) or ray (pip install -e '.[ray]')")
+    q.add_argument("--address", help="with --executor ray: the cluster (ray.init(address=...)); default: a local one")
+    q.add_argument("--workers", type=int, default=1, help="cells at once (each runs the study's threads)")
+    q.add_argument("--only", metavar="PATTERN", help="only cells whose id matches this glob or contains it")
+    q.add_argument("--dry-run", action="store_true", help="print the cells and their estimated cost; run nothing")
+    q.add_argument("--quiet", action="store_true", help="no progress bars")
+    q = study.add_parser("merge", help="join ledgers from several machines; two different records of a cell "
+                         "are refused")  # fmt: skip
+    q.add_argument("ledgers", nargs="+", metavar="LEDGER")
+    q.add_argument("--out", required=True, help="the merged ledger to write")
+    q = study.add_parser("report", help="tables, figures and claims from ledgers alone")
+    q.add_argument("ledgers", nargs="+", metavar="LEDGER")
+    q.add_argument("--out", required=True, help="where report.md, study.json and the figures go")
+    q.add_argument("--publish", action="store_true",
+                   help="also rewrite assets/results/ (ledgers, report, figures) and the README's results")  # fmt: skip
+    p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("bench", help="measure stepping, rendering and IK speed on this machine")
     p.add_argument("--task", default="lift_block")

@@ -24,6 +24,28 @@ class WorkerDiedError(StairBenchError):
     """A worker process ended without finishing its job."""
 
 
+def die_with_parent() -> None:
+    """Ask the kernel to end this process when its parent dies (Linux; elsewhere nothing): a
+    worker whose driver was killed with -9 would otherwise run on, orphaned."""
+    if sys.platform != "linux":
+        return
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent was gone before the call
+        os._exit(1)
+
+
+def _child_init(initializer: Callable[..., None] | None, initargs: tuple) -> None:
+    die_with_parent()
+    if initializer is not None:
+        initializer(*initargs)
+
+
 def cap_workers(requested: int, jobs: int, what: str) -> int:
     """`requested` capped at the jobs there are and the cores this process may use (a note on
     stderr when capped): more processes than either only add start-up time and memory."""
@@ -54,7 +76,8 @@ def results(
         for i, job in enumerate(jobs):
             yield i, fn(job)
         return
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=initializer, initargs=initargs)
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_child_init,
+                               initargs=(initializer, initargs))  # fmt: skip
     futures = {pool.submit(fn, job): i for i, job in enumerate(jobs)}
     processes = list(getattr(pool, "_processes", {}).values())  # started by the first submits
     clean = False

@@ -15,7 +15,6 @@ Execution (`execution`):
 from __future__ import annotations
 
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from stair_bench.harness.rollout import ENSEMBLE_DECAY, EXECUTIONS, TemporalEnse
 __all__ = ["ENSEMBLE_DECAY", "EVAL_SEED_BASE", "TemporalEnsemble", "evaluate", "observation_batch", "rollout", "table"]
 from stair_bench.locks import exclusive
 from stair_bench.paths import atomic_write
+from stair_bench.provenance import DEFAULT_THREADS, check_threads, commit, machine, torch_threads, versions
 from stair_bench.workers import cap_workers, results
 
 EVAL_SEED_BASE = 1_000_000_000
@@ -72,13 +72,17 @@ def evaluate(
     execution: str = "receding",
     protocol: str = "full",
     offsets: tuple[float, ...] = OFFSETS,
+    threads: int = DEFAULT_THREADS,
 ) -> Path:
     """Roll out a checkpoint on every task it was trained on; writes results.json beside it
     (the recovery protocol: results_recovery.json, `trials` per task and offset).
     `workers` processes share the trials (the results do not depend on how many). Each
     finished trial goes to the run's trials journal at once, so a killed eval keeps its trials
-    and the same command continues; results.json is replaced only when every trial is in."""
-    _, spec, step, _ = load_run(checkpoint, device)
+    and the same command continues; results.json is replaced only when every trial is in.
+    `threads`: torch threads per rollout, here or in each worker (the policy's sampling reduces
+    in their order, so they are part of what a trial is)."""
+    check_threads(threads)
+    _, spec, step, dev = load_run(checkpoint, device)
     check_rig(spec, checkpoint)
     trials = spec.profile.trials if trials is None else trials
     if trials < 1 or workers < 1:  # checked before anything is written: results.json stays as it was
@@ -97,10 +101,12 @@ def evaluate(
     else:  # a seed's offsets side by side: a worker computes its hand-over once
         jobs = [(ck, device, t, s, video, execution, m) for t in spec.tasks for s in recovery_seeds(trials)
                 for m in offsets]  # fmt: skip
-    key = {"config_hash": spec.hash, "step": step, "execution": execution, "protocol": protocol, "video": video}
-    with exclusive(run, "stair-bench eval"):
-        results, seconds = _run_trials(jobs, run / JOURNAL, key, workers, progress)
-        path = _write_results(run, spec, step, execution, results, protocol, {"rollout_s": seconds, "workers": workers})
+    key = {"config_hash": spec.hash, "step": step, "execution": execution, "protocol": protocol, "video": video,
+           "threads": threads}  # fmt: skip
+    with exclusive(run, "stair-bench eval"), torch_threads(threads):
+        results, seconds = _run_trials(jobs, run / JOURNAL, key, workers, progress, threads)
+        compute = {"rollout_s": seconds, "workers": workers, "threads": threads, **machine(dev.type)}
+        path = _write_results(run, spec, step, execution, results, protocol, compute)
         (run / JOURNAL).unlink(missing_ok=True)  # resume-only: a later eval rolls out again
     return path
 
@@ -148,7 +154,9 @@ def _read_journal(journal: Path, key: dict, seconds: dict | None = None) -> dict
     return done
 
 
-def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progress: bool) -> tuple[list[dict], float]:
+def _run_trials(
+    jobs: list[tuple], journal: Path, key: dict, workers: int, progress: bool, threads: int = DEFAULT_THREADS
+) -> tuple[list[dict], float]:
     """Every job's trial, in job order: taken from the journal where it already ran, else
     rolled out and appended to the journal (flushed) as it finishes; and the rollouts' total
     seconds (summed over workers, across resumes)."""
@@ -164,7 +172,7 @@ def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progr
             open(journal, "a") as log:  # fmt: skip
         n = cap_workers(workers, len(todo), "eval") if workers > 1 and todo else 1
         stream = results(_trial, todo, n, "eval", lambda: f"{len(done)} finished trials are kept in {journal}",
-                         ordered=False, initializer=torch.set_num_threads, initargs=(1,))  # fmt: skip
+                         ordered=False, initializer=torch.set_num_threads, initargs=(threads,))  # fmt: skip
         for _, r in stream:
             wall = r.pop("_wall_s", 0.0)
             done[_trial_id(r["task"], r["seed"], r.get("m"))] = r
@@ -179,10 +187,6 @@ def _run_trials(jobs: list[tuple], journal: Path, key: dict, workers: int, progr
 def _write_results(
     run: Path, spec, step: int, execution: str, results: list[dict], protocol: str = "full", compute: dict | None = None
 ) -> Path:
-    import mujoco
-
-    from stair_bench import __version__
-
     profile = spec.profile
 
     out = {
@@ -194,12 +198,8 @@ def _write_results(
         "execution": execution,
         "encoder": spec.encoder,
         "data_files": [f["path"] for f in spec.data_files],
-        "versions": {
-            "stair_bench": __version__,
-            "torch": torch.__version__,
-            "mujoco": mujoco.__version__,
-            "python": platform.python_version(),
-        },
+        "versions": versions(),
+        **commit(),
         "protocol": protocol,
         "compute": {**train_compute(run, profile.batch_size), "eval": compute or {}},  # what the row cost, for planning
         "trials": results,

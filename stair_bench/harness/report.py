@@ -555,15 +555,12 @@ def report(
     (every cell as counts, `harness/published.py`). Runs record the data files they trained
     on; for results that do not, `data_dir` (the `--data-dir` of training) is searched for
     `<profile>/<task>/<data>.h5`. `published` rows-files fill in cells runs_dir lacks."""
-    from stair_bench.data.stats import format_stats, plot_stats, public
-    from stair_bench.env import capture_range
-    from stair_bench.paths import atomic_write
 
     runs_dir = Path(runs_dir)
     out = Path(out) if out else runs_dir / "report"
     if not runs_dir.is_dir():
         raise ConfigError(f"{runs_dir}: not a folder of runs; pass the --out of `stair-bench run` (e.g. runs)")
-    from stair_bench.harness.published import load_all, merge, rows_record
+    from stair_bench.harness.published import load_all, merge
 
     given_full, given_recovery = load_all(tuple(published))
     recovery = collect(runs_dir, "results_recovery.json", required=False)
@@ -585,6 +582,26 @@ def report(
                 path = output_path(Path(data_dir) / folder, task, style)
                 if path.exists() and not any(Path(f).resolve() == path.resolve() for f in cell["data_files"]):
                     cell["data_files"].add(str(path.resolve()))
+    return write_report(cells, recovery, out, figures, f"under `{runs_dir}`")
+
+
+def write_report(
+    cells: dict[str, dict],
+    recovery: dict[str, dict],
+    out: Path,
+    figures: bool = True,
+    source: str = "",
+    prefix: tuple[str, ...] = (),
+) -> Path:
+    """report.md, report.json and rows.json in `out` for pooled cells ("profile:policy/data" ->
+    trials and what the runs recorded), after the lines of `prefix` (`study report` puts its
+    seed-level tables there)."""
+    from stair_bench.data.stats import format_stats, plot_stats, public
+    from stair_bench.env import capture_range
+    from stair_bench.harness.published import rows_record
+    from stair_bench.paths import atomic_write
+
+    out.mkdir(parents=True, exist_ok=True)
     paper = paper_results()
     by_profile: dict[str, dict[str, dict]] = defaultdict(dict)
     for key, cell in cells.items():
@@ -592,9 +609,10 @@ def report(
         by_profile[profile][name] = cell
     r, lam = resample_setting()
     lines = [
+        *prefix,
         "# stair-bench replication report",
         "",
-        f"From {len(cells)} evaluated (policy, data, profile) cells under `{runs_dir}`. Simulated cells: "
+        f"From {len(cells)} evaluated (policy, data, profile) cells {source}. Simulated cells: "
         "success rate, 95% Wilson interval, (successes/trials). Paper: the real-robot figure "
         "(15 trials per task, 30 per level, 90 overall).",
         "",

@@ -20,6 +20,7 @@ from stair_bench.errors import ConfigError
 from stair_bench.harness.config import Profile, profile_from_dict
 from stair_bench.policy.base import ModelConfig
 from stair_bench.policy.registry import Preset, parse_preset
+from stair_bench.provenance import DEFAULT_THREADS
 from stair_bench.tables import parse_table
 
 #: Bumped when what a config means changes (the fields, or how a model reads them).
@@ -45,6 +46,8 @@ class RunSpec:
     encoder: str = ""  # the policy's `describe()`
     model: ModelConfig | None = None  # as recorded; None: from the profile (a new run)
     recorded_hash: str = ""  # the hash the run was written with (a read run keeps it)
+    # torch threads it trains with: another count is another policy (provenance.py); 0: not recorded
+    threads: int = DEFAULT_THREADS
 
     @property
     def model_config(self) -> ModelConfig:
@@ -67,6 +70,7 @@ class RunSpec:
             "task_index": dict(self.task_index),
             "model": dataclasses.asdict(self.model_config),
             "seed": self.seed,
+            "threads": self.threads,
             "encoder": self.encoder,
             "data_files": [dict(f) for f in self.data_files],
         }
@@ -97,6 +101,7 @@ class RunSpec:
                 profile=profile_from_dict(config["profile"], where),
                 task_index=dict(config["task_index"]),
                 seed=int(config["seed"]),
+                threads=int(config.get("threads", 0)),
                 data_files=tuple(config.get("data_files", ())),
                 encoder=config.get("encoder", ""),
                 # the model as it was built, not as today's defaults would build it

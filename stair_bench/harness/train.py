@@ -27,6 +27,7 @@ from stair_bench.harness.data import DATA_CONDITIONS, describe_files, ensure_dat
 from stair_bench.harness.run import RunSpec, task_index, write_config
 from stair_bench.locks import exclusive
 from stair_bench.policy.registry import load_preset
+from stair_bench.provenance import DEFAULT_THREADS, check_threads, torch_threads
 
 
 def task_names(tasks: list[str] | None = None) -> list[str]:
@@ -56,8 +57,10 @@ def train(
     device: str = "auto",
     seed: int = 0,
     progress: bool = True,
+    threads: int = DEFAULT_THREADS,
 ) -> Path:
-    """Train (or resume) a run; returns its directory."""
+    """Train (or resume) a run; returns its directory. `threads`: torch threads, part of the
+    run's identity (another count reduces in another order: another policy)."""
 
     if data not in DATA_CONDITIONS:
         raise ConfigError(f"--data must be one of {list(DATA_CONDITIONS)}, got {data!r}")
@@ -67,14 +70,16 @@ def train(
     if not 0 <= seed < 2**32:
         raise ConfigError(f"--seed must be in [0, 2^32), got {seed}")
     files = ensure_data(names, data, prof, Path(data_dir) / prof.data_name, progress)
-    spec = RunSpec(preset, data, tuple(names), prof, task_index(), seed, tuple(describe_files(files, prof.episodes)))
-    s = setup.build(spec, files, dev)
-    model, batches = s.model, s.batches
-    spec = dataclasses.replace(spec, encoder=model.describe())
-    run = Path(out) / spec.folder
-    run.mkdir(parents=True, exist_ok=True)
-    with exclusive(run, "stair-bench train"):
-        _loop(run, spec, model, batches, dev, f"train {policy} on {data}", progress)
+    spec = RunSpec(preset, data, tuple(names), prof, task_index(), seed, tuple(describe_files(files, prof.episodes)),
+                   threads=check_threads(threads))  # fmt: skip
+    with torch_threads(threads):
+        s = setup.build(spec, files, dev)
+        model, batches = s.model, s.batches
+        spec = dataclasses.replace(spec, encoder=model.describe())
+        run = Path(out) / spec.folder
+        run.mkdir(parents=True, exist_ok=True)
+        with exclusive(run, "stair-bench train"):
+            _loop(run, spec, model, batches, dev, f"train {policy} on {data}", progress)
     return run
 
 

@@ -1,0 +1,184 @@
+"""The ledger: one JSON Lines record per finished cell, the only source of published numbers.
+
+A record holds the cell (row, profile, tasks, training seed, protocols, threads, device), its
+run's config hash, the benchmark version, the commit, the package builds, the machine, every
+trial's outcome with its evaluation seed (columns per protocol and task, `cells.columns`) and
+the wall times. Records are appended whole by the driver alone, one line and an fsync each, so
+a kill leaves at most a torn last line, which a reader skips and the next append ends.
+
+Archived records (`"archived": true`) are rows measured before the study ran as code: counts
+per task, one training seed each, with the commit they were measured at. They are read beside
+new rows, labelled, and never pooled with them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from stair_bench.errors import ConfigError
+from stair_bench.study.cells import LEDGER_FORMAT
+
+#: the fields that decide what a record says: two records of one cell that differ in any of
+#: these are two different measurements, and a merge refuses them
+OUTCOME_FIELDS = ("cell", "spec_hash", "config_hash", "benchmark_version", "outcomes", "counts", "archived")
+
+
+def cell_id(record: dict[str, Any]) -> str:
+    return record["cell"]["id"]
+
+
+def read(path: str | Path) -> list[dict[str, Any]]:
+    """Every record of a ledger, checked; a torn last line (a kill mid-append) is skipped."""
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such ledger; `stair-bench study run` writes one") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path} is a folder; give a ledger file (ledger.jsonl)") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a ledger (not UTF-8 text)") from None
+    lines = text.split("\n")
+    records = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 1:  # torn last line: the append that a kill interrupted
+                continue
+            raise ConfigError(f"{path}: line {i + 1} is not JSON ({e}); the ledger is damaged") from None
+        check(record, f"{path}: line {i + 1}")
+        records.append(record)
+    return records
+
+
+def check(record: Any, where: str) -> None:
+    """A one-line error naming what a record lacks; the report counts only what trials record."""
+    if not isinstance(record, dict) or record.get("format") != LEDGER_FORMAT:
+        raise ConfigError(f"{where}: not a ledger record of format {LEDGER_FORMAT}")
+    cell = record.get("cell")
+    if not isinstance(cell, dict) or not all(k in cell for k in ("id", "row", "profile", "tasks", "seed")):
+        raise ConfigError(f"{where}: its cell lacks id, row, profile, tasks or seed")
+    body = record.get("counts") if record.get("archived") else record.get("outcomes")
+    if not isinstance(body, dict):
+        raise ConfigError(f"{where}: no {'counts' if record.get('archived') else 'outcomes'}")
+    for protocol, tasks in body.items():
+        if protocol not in ("full", "recovery") or not isinstance(tasks, dict):
+            raise ConfigError(f"{where}: protocol {protocol!r} is not full or recovery")
+        for task, col in tasks.items():
+            _check_column(col, protocol, bool(record.get("archived")), f"{where}, {protocol} {task}")
+
+
+def _check_column(col: Any, protocol: str, archived: bool, where: str) -> None:
+    from stair_bench.harness.published import LEVELS
+
+    if not isinstance(col, dict) or col.get("level") not in LEVELS:
+        raise ConfigError(f"{where}: level must be one of {list(LEVELS)}")
+    if archived:
+        counts = [col.get("m", {}).values()] if protocol == "recovery" else [[[col.get("k"), col.get("n")]]]
+        for kn in (x for group in counts for x in group):
+            if not (isinstance(kn, list) and len(kn) == 2 and all(isinstance(v, int) for v in kn)
+                    and 0 <= kn[0] <= kn[1]):  # fmt: skip
+                raise ConfigError(f"{where}: {kn!r} is not [successes, trials]")
+        return
+    n = len(col.get("success", []))
+    need = ["seed", "success", "steps", *(["m"] if protocol == "recovery" else [])]
+    for key in need:
+        if not isinstance(col.get(key), list) or len(col[key]) != n:
+            raise ConfigError(f"{where}: column {key!r} is missing or not {n} long")
+    if any(v not in (0, 1) for v in col["success"]):
+        raise ConfigError(f"{where}: success must be 0 or 1 per trial")
+
+
+def append(path: str | Path, record: dict[str, Any]) -> None:
+    """Append one record as one line, flushed to disk before returning. A torn last line left by
+    a kill is ended first, so the new record starts its own line."""
+    path = Path(path)
+    check(record, "a new record")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    line = json.dumps(record, separators=(",", ":"), sort_keys=True) + "\n"
+    with open(path, "ab") as f:
+        if f.tell() and not _ends_with_newline(path):
+            f.write(b"\n")
+        f.write(line.encode())
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
+
+
+def same(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return all(a.get(k) == b.get(k) for k in OUTCOME_FIELDS)
+
+
+def index(records: list[dict[str, Any]], where: str = "") -> dict[str, dict[str, Any]]:
+    """Records by cell id; the same record twice counts once, two different records of one cell
+    are refused (naming both)."""
+    out: dict[str, dict[str, Any]] = {}
+    for r in records:
+        key = cell_id(r)
+        if key in out and not same(out[key], r):
+            a, b = out[key], r
+            raise ConfigError(
+                f"{where}cell {key} has two different records (commit {str(a.get('commit'))[:10]} on "
+                f"{a.get('machine', {}).get('cpu', '?')}, and commit {str(b.get('commit'))[:10]} on "
+                f"{b.get('machine', {}).get('cpu', '?')}); keep one: they are two measurements of one cell"
+            )
+        out.setdefault(key, r)
+    return out
+
+
+def merge(paths: list[str | Path], out: str | Path) -> tuple[int, int]:
+    """Join ledgers into `out` (written whole, by rename): (records written, duplicates dropped).
+    Two different records of one cell stop the merge before anything is written."""
+    from stair_bench.paths import atomic_write
+
+    if not paths:
+        raise ConfigError("give the ledgers to merge")
+    resolved = [Path(p).resolve() for p in paths]
+    if len(set(resolved)) != len(resolved):
+        raise ConfigError("a ledger is given twice; give each once")
+    records = [r for p in paths for r in read(p)]
+    merged = index(records)
+    text = "".join(json.dumps(r, separators=(",", ":"), sort_keys=True) + "\n" for r in merged.values())
+    atomic_write(Path(out), lambda tmp: tmp.write_text(text))
+    return len(merged), len(records) - len(merged)
+
+
+def trials(record: dict[str, Any], protocol: str) -> list[dict[str, Any]]:
+    """A record's trials of one protocol as the report's trial dicts (task, level, seed,
+    success, steps, reached; m and handover_failed for recovery). Archived records give their
+    counts as trials without seeds (`published`)."""
+    if record.get("archived"):
+        out = []
+        for task, col in (record.get("counts") or {}).get(protocol, {}).items():
+            pairs = col["m"].items() if protocol == "recovery" else [(None, [col["k"], col["n"]])]
+            for m, (k, n) in pairs:
+                extra = {} if m is None else {"m": int(float(m)) if float(m).is_integer() else float(m)}
+                out += [{"task": task, "level": col["level"], "success": i < k, "steps": 0, "published": True,
+                         **extra} for i in range(n)]  # fmt: skip
+        return out
+    out = []
+    for task, col in (record.get("outcomes") or {}).get(protocol, {}).items():
+        reached = col.get("reached", {})
+        for i in range(len(col["success"])):
+            t = {"task": task, "level": col["level"], "seed": col["seed"][i], "success": bool(col["success"][i]),
+                 "steps": col["steps"][i]}  # fmt: skip
+            if reached:
+                t["reached"] = {k: bool(v[i]) for k, v in reached.items()}
+            if protocol == "recovery":
+                t["m"] = col["m"][i]
+                t["protocol"] = "recovery"
+                if col.get("handover_failed", [0] * (i + 1))[i]:
+                    t["handover_failed"] = True
+            out.append(t)
+    return out
