@@ -211,7 +211,15 @@ def cmd_run(args: argparse.Namespace) -> None:
 def cmd_report(args: argparse.Namespace) -> None:
     from stair_bench.harness.report import report
 
-    path = report(args.runs, args.out, data_dir=args.data_dir, published=tuple(args.with_rows or ()))
+    given = list(args.with_rows or ())
+    ledgers = [p for p in given if p.endswith(".jsonl")]
+    cells = None
+    if ledgers:  # a study ledger's rows, under each record's own profile, beside the runs'
+        from stair_bench.study.report import load, pooled_cells
+
+        cells = pooled_cells(load(ledgers), keep_profiles=True)
+    rows = tuple(p for p in given if not p.endswith(".jsonl"))
+    path = report(args.runs, args.out, data_dir=args.data_dir, published=rows, given=cells)
     if args.claims:
         from stair_bench.harness.claims import format_claims
 
@@ -400,8 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-dir", help="where runs without recorded data files trained (`train --data-dir`)")
     p.add_argument("--claims", action="store_true", help="also print the table of the paper's claims and verdicts")
     p.add_argument("--with", dest="with_rows", action="append", metavar="FILE",
-                   help="published rows (a report's rows.json, e.g. assets/results/state_study.json) for the "
-                   "cells RUNS lacks; repeatable")  # fmt: skip
+                   help="published rows (a report's rows.json, or a study ledger such as "
+                   "assets/results/ledgers/v0-archive.jsonl) for the cells RUNS lacks; repeatable")  # fmt: skip
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("probe", help="open-loop checks of a trained run: chunk error; STAIR's use of its condition")

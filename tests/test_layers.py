@@ -15,7 +15,7 @@ import stair_bench
 
 ROOT = Path(stair_bench.__file__).parent
 LAYERS = [
-    ("errors", "paths", "tables", "geometry", "locks", "workers"),
+    ("errors", "paths", "tables", "geometry", "locks", "workers", "provenance"),
     ("render_meshes", "robot", "rendering"),
     ("tasks",),
     ("env",),
@@ -24,7 +24,9 @@ LAYERS = [
     ("video",),
     ("policy",),
     ("harness",),
-    ("bench", "footprint", "cli", "__init__"),
+    ("bench", "footprint"),
+    ("study",),  # the study runner plans from bench figures
+    ("cli", "__init__"),
 ]
 # data/ reads demo files and the platform's camera names; it needs neither tasks nor env, and
 # demos/ (which writes the files) sits above it. Lower layers must not reach up into it.

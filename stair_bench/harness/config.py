@@ -113,6 +113,15 @@ PROFILES: dict[str, Profile] = {
 }  # fmt: skip
 
 
+#: what one cell of a profile asks of a cluster beyond its threads (Ray's num_gpus), and the
+#: device it trains on by default: the paper profile is for a GPU, every other one for a CPU
+GPU_PROFILES = ("paper",)
+
+
+def default_device(profile: str) -> str:
+    return "cuda" if profile.split("-steps")[0] in GPU_PROFILES else "cpu"
+
+
 def get_profile(name: str) -> Profile:
     """A named profile, or `<profile>-steps<N>`: that profile trained for N steps on the same
     demos (a training-budget probe, e.g. for data whose demos are longer; a profile of its own

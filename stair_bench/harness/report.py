@@ -550,11 +550,13 @@ def report(
     figures: bool = True,
     data_dir: str | Path | None = None,
     published: tuple[str | Path, ...] = (),
+    given: tuple[dict[str, dict], dict[str, dict]] | None = None,
 ) -> Path:
     """Write report.md (and PNG figures) for every profile found under runs_dir, and rows.json
     (every cell as counts, `harness/published.py`). Runs record the data files they trained
     on; for results that do not, `data_dir` (the `--data-dir` of training) is searched for
-    `<profile>/<task>/<data>.h5`. `published` rows-files fill in cells runs_dir lacks."""
+    `<profile>/<task>/<data>.h5`. `published` rows-files, and `given` (full, recovery) cells
+    (a study ledger's), fill in cells runs_dir lacks."""
 
     runs_dir = Path(runs_dir)
     out = Path(out) if out else runs_dir / "report"
@@ -563,6 +565,11 @@ def report(
     from stair_bench.harness.published import load_all, merge
 
     given_full, given_recovery = load_all(tuple(published))
+    for group, extra in zip((given_full, given_recovery), given or ({}, {}), strict=True):
+        twice = sorted(set(group) & set(extra))
+        if twice:
+            raise ConfigError(f"{twice[0]} is both in a --with rows file and in a --with ledger; give each cell once")
+        group.update(extra)
     recovery = collect(runs_dir, "results_recovery.json", required=False)
     cells = collect(runs_dir, required=not (recovery or given_full or given_recovery))
     cells, recovery = merge(cells, given_full), merge(recovery, given_recovery)

@@ -96,8 +96,10 @@ def run_cell(cell: Cell, out: str | Path, data_dir: str | Path | None = None) ->
         "machine": machine(dev.type),
         "outcomes": outcomes,
         "no_handover": no_handover,
-        "wall_s": {"train": None if train_wall is None else round(train_wall, 2),
-                   **{k: round(v, 2) for k, v in wall.items()}},
+        "wall_s": {
+            "train": None if train_wall is None else round(train_wall, 2),
+            **{k: round(v, 2) for k, v in wall.items()},
+        },
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     return record
@@ -160,8 +162,12 @@ def columns(trials: list[dict], protocol: str) -> dict[str, dict[str, Any]]:
         by_task.setdefault(t["task"], []).append(t)
     out: dict[str, dict[str, Any]] = {}
     for task, ts in by_task.items():
-        col: dict[str, Any] = {"level": ts[0]["level"], "seed": [int(t["seed"]) for t in ts],
-                               "success": [int(bool(t["success"])) for t in ts], "steps": [int(t["steps"]) for t in ts]}
+        col: dict[str, Any] = {
+            "level": ts[0]["level"],
+            "seed": [int(t["seed"]) for t in ts],
+            "success": [int(bool(t["success"])) for t in ts],
+            "steps": [int(t["steps"]) for t in ts],
+        }
         if protocol == "recovery":
             col["m"] = [t["m"] for t in ts]
             col["direction"] = [_round(t.get("direction")) for t in ts]

@@ -61,7 +61,8 @@ def local(cells: list[Cell], out: Path, data_dir: Path, workers: int, started=No
 
 def ray(cells: list[Cell], out: Path, data_dir: Path, workers: int, address: str | None = None,
         started=None) -> Iterator[Outcome]:  # fmt: skip
-    """Each cell a Ray task asking for its threads as CPUs (and a GPU on cuda), in a worker
+    """Each cell a Ray task asking for its threads as CPUs (and a GPU where its device is cuda:
+    the paper profile's by default, `config.default_device`), in a worker
     process of its own (`max_calls=1`). On a local instance (no `address`) Ray gets `workers`
     cells' worth of CPUs. The demo files reach the workers by the shared path `data_dir`, or,
     where a worker's node does not see it, through Ray's object store."""

@@ -97,23 +97,30 @@ def _check_column(col: Any, protocol: str, archived: bool, where: str) -> None:
 
 def append(path: str | Path, record: dict[str, Any]) -> None:
     """Append one record as one line, flushed to disk before returning. A torn last line left by
-    a kill is ended first, so the new record starts its own line."""
+    a kill (a record half-written: its cell runs again) is cut off first, so every line of a
+    ledger is a whole record."""
     path = Path(path)
     check(record, "a new record")
     path.parent.mkdir(parents=True, exist_ok=True)
     line = json.dumps(record, separators=(",", ":"), sort_keys=True) + "\n"
     with open(path, "ab") as f:
-        if f.tell() and not _ends_with_newline(path):
-            f.write(b"\n")
+        _cut_torn_tail(path, f)
         f.write(line.encode())
         f.flush()
         os.fsync(f.fileno())
 
 
-def _ends_with_newline(path: Path) -> bool:
-    with open(path, "rb") as f:
-        f.seek(-1, os.SEEK_END)
-        return f.read(1) == b"\n"
+def _cut_torn_tail(path: Path, f) -> None:
+    size = f.tell()
+    if not size:
+        return
+    with open(path, "rb") as r:
+        text = r.read()  # a ledger is a few MB: read whole, so the cut always finds its line
+    if text.endswith(b"\n"):
+        return
+    keep = text.rfind(b"\n") + 1
+    f.truncate(keep)
+    f.seek(keep)
 
 
 def same(a: dict[str, Any], b: dict[str, Any]) -> bool:

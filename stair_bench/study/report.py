@@ -46,14 +46,15 @@ def _profile(record: dict[str, Any]) -> str:
     return p if is_current(record) else f"v{record.get('benchmark_version', '?')}-{p}"
 
 
-def pooled_cells(records: list[dict[str, Any]]) -> tuple[dict[str, dict], dict[str, dict]]:
-    """(full, recovery) cells as `harness/report.py` pools them, "profile:policy/data"."""
+def pooled_cells(records: list[dict[str, Any]], keep_profiles: bool = False) -> tuple[dict[str, dict], dict[str, dict]]:
+    """(full, recovery) cells as `harness/report.py` pools them, "profile:policy/data"; records
+    of another benchmark version under `v<version>-<profile>` unless `keep_profiles`."""
     from stair_bench.harness.recovery import policy_trials
 
     out: tuple[dict[str, dict], dict[str, dict]] = ({}, {})
     for r in records:
         c = r["cell"]
-        key = f"{_profile(r)}:{Path(c['policy']).stem}/{c['data']}"
+        key = f"{c['profile'] if keep_profiles else _profile(r)}:{Path(c['policy']).stem}/{c['data']}"
         for protocol, group in zip(("full", "recovery"), out, strict=True):
             trials = ledger.trials(r, protocol)
             if not trials:
@@ -170,7 +171,8 @@ def recovery_rows(records: list[dict[str, Any]]) -> dict[str, dict[str, seedstat
                 succ.append(col["success"][i])
             for m, (seeds, succ) in by_m.items():
                 out.setdefault(m, {}).setdefault(f"{c['profile']}:{c['row']}", seedstats.Row()).add(
-                    task, col["level"], "+".join(c["tasks"]), int(c["seed"]), seeds, succ)
+                    task, col["level"], "+".join(c["tasks"]), int(c["seed"]), seeds, succ
+                )
     return out
 
 
@@ -217,7 +219,6 @@ def plot_rows(rows: dict[str, seedstats.Row], summary: dict[str, Any], out: Path
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
-
 
 
 def archived_lines(records: list[dict[str, Any]]) -> list[str]:

@@ -145,30 +145,53 @@ def common_tasks(a: Row, b: Row) -> list[str]:
     return sorted(set(a.tasks) & set(b.tasks))
 
 
-def permutation_test(a: Row, b: Row, tasks: list[str], seed: int = 0, reps: int = REPS) -> tuple[float, float, float]:
-    """(observed mean-over-tasks difference A - B, p that A > B, p that B > A): training seeds'
-    labels shuffled within each task group (seeds of one mixture policy move together)."""
-    rng = np.random.default_rng(seed)
-    observed = a.rate(tasks) - b.rate(tasks)
-    total = np.zeros(reps)
+def _units(a: Row, b: Row, tasks: list[str]) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """(weight, A's seed values, B's seed values) per task group: a seed's value is its mean
+    rate over the group's tasks (one policy), the weight the group's share of the tasks. Where
+    the rows group the tasks differently, task by task."""
+    out = []
     ga, gb = _groups(a, tasks), _groups(b, tasks)
     for g, members in ga.items():
-        if sorted(gb.get(g, [])) != sorted(members):  # groups differ between rows: task by task
-            groups = [[t] for t in members]
-        else:
-            groups = [members]
+        groups = [members] if sorted(gb.get(g, [])) == sorted(members) else [[t] for t in members]
         for grp in groups:
-            ra = np.stack([a.seed_rates(t) for t in grp], axis=1)  # (seeds_a, tasks in group)
-            rb = np.stack([b.seed_rates(t) for t in grp], axis=1)
-            pooled = np.concatenate([ra, rb])
-            ka = len(ra)
-            perm = np.argsort(rng.random((reps, len(pooled))), axis=1)
-            first, second = pooled[perm[:, :ka]], pooled[perm[:, ka:]]  # (reps, k, tasks)
-            total += (first.mean(axis=1) - second.mean(axis=1)).sum(axis=1)
-    draws = total / len(tasks)
-    eps = 1e-12
-    p_for = float((1 + np.sum(draws >= observed - eps)) / (reps + 1))
-    p_against = float((1 + np.sum(draws <= observed + eps)) / (reps + 1))
+            va = np.mean([a.seed_rates(t) for t in grp], axis=0)
+            vb = np.mean([b.seed_rates(t) for t in grp], axis=0)
+            out.append((len(grp) / len(tasks), va, vb))
+    return out
+
+
+def permutation_test(a: Row, b: Row, tasks: list[str], seed: int = 0, reps: int = REPS) -> tuple[float, float, float]:
+    """(observed mean-over-tasks difference A - B, p that A > B, p that B > A): training seeds'
+    labels shuffled within each task group (seeds of one mixture policy move together). The
+    statistic is the difference over its standard error, the seeds' spread pooled within rows
+    and groups (a studentized permutation test: a raw difference would count the gap itself as
+    spread under the shuffles and lose power); with one seed per row, the raw difference."""
+    rng = np.random.default_rng(seed)
+    units = _units(a, b, tasks)
+    observed = sum(w * (va.mean() - vb.mean()) for w, va, vb in units)
+    df = sum(len(va) + len(vb) - 2 for _, va, vb in units)
+    diff = np.zeros(reps + 1)
+    ss_res = np.zeros(reps + 1)
+    se_scale = 0.0
+    for w, va, vb in units:
+        pooled = np.concatenate([va, vb])
+        ka = len(va)
+        perm = np.argsort(rng.random((reps, len(pooled))), axis=1)
+        first = np.vstack([va, pooled[perm[:, :ka]]])  # row 0: the observed labels
+        second = np.vstack([vb, pooled[perm[:, ka:]]])
+        diff += w * (first.mean(axis=1) - second.mean(axis=1))
+        ss_res += ((first - first.mean(axis=1, keepdims=True)) ** 2).sum(axis=1)
+        ss_res += ((second - second.mean(axis=1, keepdims=True)) ** 2).sum(axis=1)
+        se_scale += w * w * (1 / ka + 1 / len(vb))
+    if df > 0:
+        se = np.sqrt(np.maximum(ss_res / df, 1e-12) * se_scale)
+        stat = diff / se
+    else:
+        stat = diff
+    obs, draws = stat[0], stat[1:]
+    eps = 1e-9 * max(1.0, abs(obs))
+    p_for = float((1 + np.sum(draws >= obs - eps)) / (reps + 1))
+    p_against = float((1 + np.sum(draws <= obs + eps)) / (reps + 1))
     return float(observed), p_for, p_against
 
 
@@ -244,26 +267,34 @@ def seed_claim(name: str, a: Row, b: Row, seed: int = 0, reps: int = REPS) -> di
     }
 
 
-def simulate_row(rng: np.random.Generator, base: list[float], seed_sd: float, seeds: int, trials: int,
+def simulate_row(rng: np.random.Generator, base: list[float], logit_sd: float, seeds: int, trials: int,
                  shift: float = 0.0) -> Row:  # fmt: skip
-    """A synthetic row (for tests and power figures): per task, each seed's true rate is the
-    task's base rate plus `shift` plus a normal seed effect of `seed_sd`, clipped to [0, 1];
-    its trials are Bernoulli draws at that rate on shared evaluation seeds."""
+    """A synthetic row (for tests and power figures): per task, each training seed's true rate
+    is the task's base rate plus `shift`, moved by a normal seed effect of `logit_sd` on the
+    logit scale (rates are bounded: a task at its floor has no spread, as open_lock's 0 of 50 at
+    every seed); its trials are Bernoulli draws at that rate on shared evaluation seeds."""
     row = Row()
     for i, p in enumerate(base):
         task = f"task{i}"
+        centre = math.log((p + shift) / (1 - p - shift))
         for s in range(seeds):
-            q = min(1.0, max(0.0, p + shift + rng.normal(0.0, seed_sd)))
+            q = 1 / (1 + math.exp(-(centre + rng.normal(0.0, logit_sd))))
             row.add(task, "easy", task, s, list(range(trials)), (rng.random(trials) < q).astype(int).tolist())
     return row
 
 
 def measured_seed_sd(counts: list[int], trials: int) -> float:
-    """The between-seed spread of one cell, by moments: the seeds' rates' variance less the
-    binomial part (coin_into_safe's 21, 41, 31 of 50 give about 0.19)."""
+    """The between-seed spread of one cell's rate, by moments: the seeds' rates' variance less
+    the binomial part (coin_into_safe's 21, 41, 31 of 50 give about 0.19)."""
     rates = np.asarray(counts) / trials
     p = rates.mean()
     return float(math.sqrt(max(0.0, rates.var(ddof=1) - p * (1 - p) / trials)))
+
+
+def measured_logit_sd(counts: list[int], trials: int) -> float:
+    """The same spread on the logit scale, at the cell's mean rate (delta method)."""
+    p = float(np.mean(counts)) / trials
+    return measured_seed_sd(counts, trials) / (p * (1 - p)) if 0 < p < 1 else 0.0
 
 
 def rows_from(records: list[dict[str, Any]], protocol: str = "full",

@@ -98,7 +98,7 @@ class Settings:
     seeds: tuple[int, ...]
     tasks: tuple[str, ...] = ()  # empty: the six paper tasks
     threads: int = DEFAULT_THREADS  # torch threads per cell, for training and rollouts
-    device: str = "cpu"
+    device: str = ""  # cpu, cuda or auto; empty: the profile's (`config.default_device`)
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -157,11 +157,12 @@ class Study:
         """Every cell, row by row, then seed by seed, then task group: the order a local
         executor starts them in (the first seed of every row first, so a partial study already
         has one policy per cell)."""
-        from stair_bench.harness.config import get_profile
+        from stair_bench.harness.config import default_device, get_profile
         from stair_bench.harness.train import task_names
 
         out: list[Cell] = []
         s = self.settings
+        device = s.device or default_device(s.profile)
         seeds_first = sorted({seed for r in self.rows for seed in (r.seeds or s.seeds)})
         per_row = []
         for row in self.rows:
@@ -178,7 +179,7 @@ class Study:
                     continue
                 for g in groups:
                     out.append(Cell(self.name, row.name, row.policy, row.data, profile, g, seed, protocols,
-                                    s.threads, s.device))  # fmt: skip
+                                    s.threads, device))  # fmt: skip
         return out
 
 
@@ -236,7 +237,7 @@ def _check(study: Study, where: str) -> None:
             unknown = [p for p in row.protocols if p not in study.protocols]
             if unknown:
                 raise ConfigError(f"rows {i}: protocols {unknown} are not among the study's {list(study.protocols)}")
-        if s.device not in ("cpu", "cuda", "auto"):
+        if s.device not in ("", "cpu", "cuda", "auto"):
             raise ConfigError(f"device must be cpu, cuda or auto, got {s.device!r}")
         cells = study.cells()
     except StairBenchError as e:
