@@ -214,10 +214,10 @@ def cmd_report(args: argparse.Namespace) -> None:
     given = list(args.with_rows or ())
     ledgers = [p for p in given if p.endswith(".jsonl")]
     cells = None
-    if ledgers:  # a study ledger's rows, under each record's own profile, beside the runs'
+    if ledgers:  # a study ledger's rows beside the runs' (archived ones under v0-<profile>, apart)
         from stair_bench.study.report import load, pooled_cells
 
-        cells = pooled_cells(load(ledgers), keep_profiles=True)
+        cells = pooled_cells(load(ledgers))
     rows = tuple(p for p in given if not p.endswith(".jsonl"))
     path = report(args.runs, args.out, data_dir=args.data_dir, published=rows, given=cells)
     if args.claims:

@@ -87,3 +87,26 @@ def test_seeds_of_one_mixture_policy_move_together():
 @pytest.mark.parametrize("counts", [[0, 0, 0], [50, 50, 50]])
 def test_floors_and_ceilings_have_no_seed_spread(counts):
     assert ss.measured_seed_sd(counts, 50) == 0.0
+
+
+def test_one_policy_for_several_tasks_at_three_seeds_is_not_testable_rather_than_not_separable():
+    """A mixture row's seeds are one unit over its tasks: at 3 seeds a row there are 20 splits,
+    so no p can fall below alpha / 2, whatever the gap; the verdict says so."""
+
+    def mixture(q: float) -> ss.Row:
+        row = ss.Row()
+        for seed in range(3):
+            for t in ("a", "b", "c"):
+                row.add(t, "easy", "a+b+c", seed, list(range(50)), [1] * int(50 * q) + [0] * (50 - int(50 * q)))
+        return row
+
+    claim = ss.seed_claim("a > b", mixture(0.9), mixture(0.1), reps=1000)
+    assert claim["verdict"].startswith("not testable with these seeds") and claim["p"] >= 0.05
+
+
+def test_seeds_with_other_trial_counts_are_resampled_apart():
+    row = ss.Row()
+    row.add("t", "easy", "t", 0, list(range(4)), [1, 1, 0, 0])
+    row.add("t", "easy", "t", 1, list(range(6)), [1, 1, 1, 1, 1, 1])
+    s = ss.row_summary(row, reps=500)
+    assert s["rate"] == 0.75 and s["lo"] <= 0.75 <= s["hi"] and s["per_task"]["t"]["trials"] == [4, 6]

@@ -200,6 +200,14 @@ def test_merge_joins_ledgers_and_refuses_two_records_of_one_cell(smoke_run, tmp_
     assert main(["study", "merge", str(a), str(b), "--out", str(tmp_path / "d.jsonl")]) == 2
     err = capsys.readouterr().err
     assert f"cell {rs[0]['cell']['id']} has two different records" in err and not (tmp_path / "d.jsonl").exists()
+    # an existing ledger is never overwritten by a merge that does not read it
+    assert main(["study", "merge", str(a), "--out", str(c)]) == 2
+    assert "exists and is not among the ledgers merged" in capsys.readouterr().err
+    assert len(ledger.read(c)) == 4
+    # the same cell recorded under another study's name is the same measurement
+    renamed = json.loads(json.dumps(rs[0]))
+    renamed["cell"]["study"] = "another"
+    assert ledger.same(rs[0], renamed)
 
 
 def test_a_torn_last_line_is_skipped_and_the_next_append_starts_its_own_line(smoke_run, tmp_path):
@@ -215,6 +223,11 @@ def test_a_torn_last_line_is_skipped_and_the_next_append_starts_its_own_line(smo
     path.write_text("not json\n" + path.read_text())
     with pytest.raises(ConfigError, match="line 1 is not JSON"):
         ledger.read(path)
+    # a whole last record whose newline an editor stripped is kept, not cut as torn
+    whole = tmp_path / "w.jsonl"
+    whole.write_text(json.dumps(rs[0]))
+    ledger.append(whole, rs[1])
+    assert [r["cell"]["id"] for r in ledger.read(whole)] == [rs[0]["cell"]["id"], rs[1]["cell"]["id"]]
 
 
 def test_study_report_from_ledgers_alone_shows_archived_rows_apart(smoke_run, tmp_path, capsys):
@@ -258,6 +271,34 @@ def test_publish_rewrites_the_results_folder_and_the_readme_block_only(smoke_run
     (root / "README.md").write_text("no markers")
     with pytest.raises(ConfigError, match="no results markers"):
         publish([out / "ledger.jsonl"], root)
+    other = tmp_path / "elsewhere" / "ledger.jsonl"
+    other.parent.mkdir()
+    shutil.copy(out / "ledger.jsonl", other)
+    with pytest.raises(ConfigError, match=r"two ledgers are named ledger\.jsonl; merge them first"):
+        publish([out / "ledger.jsonl", other], root)
+
+
+def test_a_cell_that_faults_is_one_line_with_its_traceback_kept_and_the_others_go_on(tmp_path, monkeypatch):
+    from stair_bench.study import executors
+
+    def boom(cell, out, data_dir):
+        raise RuntimeError("a fault deep inside")
+
+    monkeypatch.setattr(executors, "run_cell", boom)
+    record, error = executors._guarded(load_study(SMOKE).cells()[0], str(tmp_path), str(tmp_path / "data"))
+    assert record is None and error.startswith("RuntimeError: a fault deep inside (traceback in ")
+    (log,) = (tmp_path / "failed").iterdir()
+    assert "Traceback" in log.read_text() and "a fault deep inside" in log.read_text()
+
+
+def test_a_record_with_wrong_types_is_refused_in_one_line(smoke_run, tmp_path):
+    _, records = smoke_run
+    bad = json.loads(json.dumps(next(iter(records.values()))))
+    bad["cell"]["seed"] = "zero"
+    path = tmp_path / "l.jsonl"
+    path.write_text(json.dumps(bad) + "\n")
+    with pytest.raises(ConfigError, match="seed must be an integer"):
+        ledger.read(path)
 
 
 def test_threads_are_part_of_a_run_and_of_its_evaluation(tmp_path):

@@ -135,16 +135,21 @@ def _reusable(run: Path, protocol: str, spec, threads: int) -> Path | None:
         state = read_checkpoint(checkpoint_file(run), "cpu")
     except Exception:  # missing or unreadable (any way): roll it out again
         return None
+    from stair_bench.harness.evaluate import eval_seeds
+    from stair_bench.harness.recovery import recovery_seeds
+
     trials = res.get("trials", [])
-    offsets = sorted({t.get("m") for t in trials}) if protocol == "recovery" else [None]
     want = sorted(spec.offsets) if protocol == "recovery" else [None]
-    tasks = {t.get("task") for t in trials}
+    seeds = recovery_seeds(spec.trials) if protocol == "recovery" else eval_seeds(spec.trials)
+    tasks = sorted({t.get("task") for t in trials})
+    expected = sorted((t, s, m) for t in tasks for s in seeds for m in want)
+    got = sorted((t.get("task"), t.get("seed"), t.get("m")) for t in trials)
     ok = (
         res.get("protocol") == protocol
+        and res.get("execution") == "receding"
         and res.get("train_steps") == state.get("step")
         and res.get("compute", {}).get("eval", {}).get("threads") == threads
-        and offsets == want
-        and len(trials) == spec.trials * len(tasks) * len(want)
+        and got == expected
     )
     return path if ok else None
 

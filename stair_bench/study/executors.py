@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -27,16 +28,34 @@ Outcome = tuple[Cell, dict[str, Any] | None, str | None]
 
 
 def _guarded(cell: Cell, out: str, data_dir: str) -> tuple[dict | None, str | None]:
+    """The cell's record, or its error as one line; an error that is not stair-bench's own
+    leaves its traceback in OUT/failed/<cell>.log (the other cells go on)."""
     try:
         return run_cell(cell, out, data_dir), None
     except StairBenchError as e:
         return None, str(e)
+    except Exception as e:  # a fault: kept whole for whoever debugs it
+        import traceback
+
+        log = Path(out) / "failed" / (cell.id.replace(":", "_").replace("/", "_") + ".log")
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(traceback.format_exc())
+        return None, f"{type(e).__name__}: {e} (traceback in {log})"
+
+
+#: BLAS and OpenMP pools of the numpy and torch a cell's process loads, pinned to its threads
+#: (set before the process starts: they are read once, at import)
+def _thread_env(threads: int) -> dict[str, str]:
+    return {k: str(threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
 
 
 def local(cells: list[Cell], out: Path, data_dir: Path, workers: int, started=None) -> Iterator[Outcome]:
-    """Each cell in a spawned process of its own, `workers` at a time."""
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), max_tasks_per_child=1,
-                               initializer=die_with_parent)  # fmt: skip
+    """Each cell in a spawned process of its own, `workers` at a time (Python 3.10, which cannot
+    recycle a pool's processes, reuses them: cells still set their threads and seeds)."""
+    fresh = {"max_tasks_per_child": 1} if sys.version_info >= (3, 11) else {}
+    saved = {k: os.environ.get(k) for k in _thread_env(1)}
+    os.environ.update(_thread_env(max(c.threads for c in cells)))  # inherited by the spawned workers
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=die_with_parent, **fresh)
     futures = {pool.submit(_guarded, c, str(out), str(data_dir)): c for c in cells}
     clean = False
     try:
@@ -57,6 +76,11 @@ def local(cells: list[Cell], out: Path, data_dir: Path, workers: int, started=No
         clean = True
     finally:
         pool.shutdown(wait=clean, cancel_futures=not clean)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def ray(cells: list[Cell], out: Path, data_dir: Path, workers: int, address: str | None = None,
@@ -71,7 +95,9 @@ def ray(cells: list[Cell], out: Path, data_dir: Path, workers: int, address: str
     except ImportError:
         raise ConfigError('--executor ray needs Ray: pip install -e ".[ray]" (or pip install ray)') from None
     threads = max(c.threads for c in cells)
-    env = {k: os.environ[k] for k in ("MENAGERIE_ROOT", "MUJOCO_GL") if k in os.environ}
+    # a local instance's workers see this machine's robot model; a cluster's nodes bring their own
+    env = {} if address else {k: os.environ[k] for k in ("MENAGERIE_ROOT", "MUJOCO_GL") if k in os.environ}
+    env.update(_thread_env(threads))
     mine = not ray_.is_initialized()
     if mine:
         if address:

@@ -64,6 +64,16 @@ def check(record: Any, where: str) -> None:
     cell = record.get("cell")
     if not isinstance(cell, dict) or not all(k in cell for k in ("id", "row", "profile", "tasks", "seed")):
         raise ConfigError(f"{where}: its cell lacks id, row, profile, tasks or seed")
+    if not (
+        _is_int(cell["seed"])
+        and all(isinstance(cell[k], str) for k in ("id", "row", "profile"))
+        and isinstance(cell["tasks"], list)
+        and cell["tasks"]
+        and all(isinstance(t, str) for t in cell["tasks"])
+    ):
+        raise ConfigError(
+            f"{where}: its cell's seed must be an integer, id, row and profile text, tasks a list of names"
+        )
     body = record.get("counts") if record.get("archived") else record.get("outcomes")
     if not isinstance(body, dict):
         raise ConfigError(f"{where}: no {'counts' if record.get('archived') else 'outcomes'}")
@@ -72,6 +82,10 @@ def check(record: Any, where: str) -> None:
             raise ConfigError(f"{where}: protocol {protocol!r} is not full or recovery")
         for task, col in tasks.items():
             _check_column(col, protocol, bool(record.get("archived")), f"{where}, {protocol} {task}")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
 
 
 def _check_column(col: Any, protocol: str, archived: bool, where: str) -> None:
@@ -86,13 +100,17 @@ def _check_column(col: Any, protocol: str, archived: bool, where: str) -> None:
                     and 0 <= kn[0] <= kn[1]):  # fmt: skip
                 raise ConfigError(f"{where}: {kn!r} is not [successes, trials]")
         return
-    n = len(col.get("success", []))
+    n = len(col.get("success", []) or [])
+    if not n:
+        raise ConfigError(f"{where}: no trials")
     need = ["seed", "success", "steps", *(["m"] if protocol == "recovery" else [])]
     for key in need:
         if not isinstance(col.get(key), list) or len(col[key]) != n:
             raise ConfigError(f"{where}: column {key!r} is missing or not {n} long")
-    if any(v not in (0, 1) for v in col["success"]):
+    if any(v not in (0, 1) or isinstance(v, bool) for v in col["success"]):
         raise ConfigError(f"{where}: success must be 0 or 1 per trial")
+    if not all(_is_int(v) for v in col["seed"] + col["steps"]):
+        raise ConfigError(f"{where}: evaluation seeds and steps must be integers")
 
 
 def append(path: str | Path, record: dict[str, Any]) -> None:
@@ -119,12 +137,30 @@ def _cut_torn_tail(path: Path, f) -> None:
     if text.endswith(b"\n"):
         return
     keep = text.rfind(b"\n") + 1
+    try:  # a whole record whose newline was stripped (an editor, a hand edit): end it, keep it
+        check(json.loads(text[keep:]), "")
+        f.write(b"\n")
+        return
+    except (ValueError, ConfigError):
+        pass
     f.truncate(keep)
     f.seek(keep)
 
 
+def _outcome(record: dict[str, Any]) -> dict[str, Any]:
+    out = {k: record.get(k) for k in OUTCOME_FIELDS}
+    out["cell"] = {k: v for k, v in (record.get("cell") or {}).items() if k != "study"}  # one cell in two studies
+    return out
+
+
 def same(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    return all(a.get(k) == b.get(k) for k in OUTCOME_FIELDS)
+    return _outcome(a) == _outcome(b)
+
+
+def _origin(r: dict[str, Any]) -> str:
+    if r.get("archived"):
+        return f"archived, commits {', '.join(r.get('commits', [])) or '?'}"
+    return f"commit {str(r.get('commit', '?'))[:10]} on {(r.get('machine') or {}).get('cpu', '?')}"
 
 
 def index(records: list[dict[str, Any]], where: str = "") -> dict[str, dict[str, Any]]:
@@ -136,9 +172,8 @@ def index(records: list[dict[str, Any]], where: str = "") -> dict[str, dict[str,
         if key in out and not same(out[key], r):
             a, b = out[key], r
             raise ConfigError(
-                f"{where}cell {key} has two different records (commit {str(a.get('commit'))[:10]} on "
-                f"{a.get('machine', {}).get('cpu', '?')}, and commit {str(b.get('commit'))[:10]} on "
-                f"{b.get('machine', {}).get('cpu', '?')}); keep one: they are two measurements of one cell"
+                f"{where}cell {key} has two different records ({_origin(a)}; and {_origin(b)}); keep one: "
+                "they are two measurements of one cell"
             )
         out.setdefault(key, r)
     return out
@@ -147,6 +182,7 @@ def index(records: list[dict[str, Any]], where: str = "") -> dict[str, dict[str,
 def merge(paths: list[str | Path], out: str | Path) -> tuple[int, int]:
     """Join ledgers into `out` (written whole, by rename): (records written, duplicates dropped).
     Two different records of one cell stop the merge before anything is written."""
+    from stair_bench.locks import exclusive
     from stair_bench.paths import atomic_write
 
     if not paths:
@@ -154,10 +190,16 @@ def merge(paths: list[str | Path], out: str | Path) -> tuple[int, int]:
     resolved = [Path(p).resolve() for p in paths]
     if len(set(resolved)) != len(resolved):
         raise ConfigError("a ledger is given twice; give each once")
-    records = [r for p in paths for r in read(p)]
-    merged = index(records)
-    text = "".join(json.dumps(r, separators=(",", ":"), sort_keys=True) + "\n" for r in merged.values())
-    atomic_write(Path(out), lambda tmp: tmp.write_text(text))
+    out = Path(out)
+    if out.exists() and out.resolve() not in resolved:
+        raise ConfigError(
+            f"{out} exists and is not among the ledgers merged; give it as an input too, or another --out"
+        )
+    with exclusive(out, "stair-bench study merge"):  # a `study run` appending to it waits its turn
+        records = [r for p in paths for r in read(p)]
+        merged = index(records)
+        text = "".join(json.dumps(r, separators=(",", ":"), sort_keys=True) + "\n" for r in merged.values())
+        atomic_write(out, lambda tmp: tmp.write_text(text))
     return len(merged), len(records) - len(merged)
 
 

@@ -54,7 +54,7 @@ def pooled_cells(records: list[dict[str, Any]], keep_profiles: bool = False) -> 
     out: tuple[dict[str, dict], dict[str, dict]] = ({}, {})
     for r in records:
         c = r["cell"]
-        key = f"{c['profile'] if keep_profiles else _profile(r)}:{Path(c['policy']).stem}/{c['data']}"
+        key = f"{_profile(r)}:{Path(c['policy']).stem}/{c['data']}"
         for protocol, group in zip(("full", "recovery"), out, strict=True):
             trials = ledger.trials(r, protocol)
             if not trials:
@@ -286,7 +286,9 @@ def study_report(paths: list[str | Path], out: str | Path, figures: bool = True)
                        "separable 95% of the time. a - b: its bootstrap interval in points (paired where both rows "
                        "ran the same evaluation seeds). P(a > b): rliable's probability of improvement. The last "
                        "column pools every trial (Fisher, one-sided at 0.05): a secondary line that ignores the "
-                       "spread between training seeds.", "", *format_seed_claims(claims), ""]  # fmt: skip
+                       "spread between training seeds. The verdict does not use the pairing of evaluation seeds "
+                       "(the seeds are what it permutes); the interval does.", "", *format_seed_claims(claims),
+                       ""]  # fmt: skip
             by_m = recovery_rows(current)
             if by_m:
                 prefix += ["## Recovery protocol, with the training seed as the unit", "",
@@ -338,6 +340,11 @@ def publish(paths: list[str | Path], root: Path | None = None) -> Path:
     if README_BEGIN not in text or README_END not in text:
         raise ConfigError(f"{readme}: no results markers ({README_BEGIN} ... {README_END}); add them where the "
                           "results summary belongs")  # fmt: skip
+    names = [Path(p).name for p in paths]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(f"two ledgers are named {twice[0]}; merge them first (`stair-bench study merge A B --out "
+                          "C.jsonl`) and publish the merged one")  # fmt: skip
     ledgers = results / "ledgers"
     ledgers.mkdir(exist_ok=True)
     for p in paths:

@@ -21,6 +21,7 @@ alone is too narrow by that spread. Here:
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -80,25 +81,42 @@ def _groups(row: Row, tasks: list[str]) -> dict[str, list[str]]:
     return out
 
 
-def _resampled_rates(row: Row, tasks: list[str], rng: np.random.Generator, reps: int,
-                     trial_idx: dict[str, np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
-    """(reps, tasks) bootstrap rates: seeds resampled within each group (the same draw for every
-    task of a group: one policy), then trials within each seed (`trial_idx[task]`, (reps, n),
-    where given: shared with a paired row)."""
-    out = np.empty((reps, len(tasks)))
-    col = {t: i for i, t in enumerate(tasks)}
+def _draws(row: Row, tasks: list[str], rng: np.random.Generator, reps: int,
+           trial_idx: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+    """Per task, (reps, k) bootstrap rates of the k chosen seeds. Seeds are resampled within
+    each task group (one draw for every task of a group: one policy). Each seed's trials are
+    resampled by position, the same positions for every seed that ran the task's evaluation
+    seeds (a crossed design; `trial_idx[task]` shares them with a paired row); a seed with
+    another trial count resamples its own. Before the seeds are drawn, their deviations from
+    the mean of the k are widened by sqrt(k / (k - 1)): a bootstrap over k seeds otherwise
+    shrinks their variance by (k - 1) / k, which at 3 seeds left the interval at 92-93%
+    coverage (README, "Rerun the study")."""
+    out = {}
     for _, members in _groups(row, tasks).items():
         k = row.n_seeds(members[0])
         pick = rng.integers(0, k, (reps, k))
+        widen = math.sqrt(k / (k - 1)) if k > 1 else 1.0
         for t in members:
-            mat = np.stack(row.success[t])  # (seeds, trials)
-            n = mat.shape[1]
-            idx = trial_idx[t] if trial_idx is not None else rng.integers(0, n, (reps, n))
-            # rate of each rep: mean over chosen seeds of mean over chosen trials
-            chosen = mat[pick]  # (reps, k, n)
-            vals = np.take_along_axis(chosen, np.broadcast_to(idx[:, None, :], chosen.shape), axis=2)
-            out[:, col[t]] = vals.mean(axis=(1, 2))
+            arrays = row.success[t]
+            if len({len(a) for a in arrays}) == 1:
+                mat = np.stack(arrays)  # (k, n)
+                n = mat.shape[1]
+                given = trial_idx.get(t) if trial_idx is not None else None
+                idx = given if given is not None and given.shape[1] == n else rng.integers(0, n, (reps, n))
+                per_seed = mat[:, idx].mean(axis=2).T  # (reps, k)
+            else:
+                per_seed = np.stack([a[rng.integers(0, len(a), (reps, len(a)))].mean(axis=1) for a in arrays], axis=1)
+            centre = per_seed.mean(axis=1, keepdims=True)
+            per_seed = centre + widen * (per_seed - centre)
+            out[t] = np.take_along_axis(per_seed, pick, axis=1)
     return out
+
+
+def _resampled_rates(row: Row, tasks: list[str], rng: np.random.Generator, reps: int,
+                     trial_idx: dict[str, np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
+    """(reps, tasks) bootstrap rates (`_draws`, each task's chosen seeds averaged)."""
+    d = _draws(row, tasks, rng, reps, trial_idx)
+    return np.stack([d[t].mean(axis=1) for t in tasks], axis=1)
 
 
 def _interval(draws: np.ndarray, alpha: float = ALPHA) -> tuple[float, float]:
@@ -128,36 +146,52 @@ def row_summary(row: Row, tasks: list[str] | None = None, seed: int = 0, reps: i
 
 
 def _iqm_draws(row: Row, tasks: list[str], rng: np.random.Generator, reps: int) -> np.ndarray:
+    """The IQM of each bootstrap draw of the (seeds x tasks) scores, drawn as `_draws` draws."""
     from rliable import metrics
 
-    k = row.n_seeds(tasks[0])
-    out = np.empty(reps)
-    for r in range(reps):
-        cols = []
-        for t in tasks:
-            pick = rng.integers(0, k, k)
-            cols.append(row.seed_rates(t)[pick])
-        out[r] = metrics.aggregate_iqm(np.stack(cols, axis=1))
-    return out
+    d = _draws(row, tasks, rng, reps)
+    scores = np.stack([d[t] for t in tasks], axis=2)  # (reps, k, tasks)
+    return np.array([metrics.aggregate_iqm(scores[r]) for r in range(reps)])
 
 
 def common_tasks(a: Row, b: Row) -> list[str]:
     return sorted(set(a.tasks) & set(b.tasks))
 
 
+def _seed_values(row: Row, tasks: list[str]) -> np.ndarray:
+    """Each training seed's mean rate over `tasks` (the seeds that ran all of them, by id)."""
+    by_seed = [dict(zip(row.seeds[t], row.seed_rates(t), strict=True)) for t in tasks]
+    ids = sorted(set.intersection(*(set(d) for d in by_seed)))
+    return np.array([np.mean([d[i] for d in by_seed]) for i in ids])
+
+
 def _units(a: Row, b: Row, tasks: list[str]) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """(weight, A's seed values, B's seed values) per task group: a seed's value is its mean
-    rate over the group's tasks (one policy), the weight the group's share of the tasks. Where
-    the rows group the tasks differently, task by task."""
-    out = []
-    ga, gb = _groups(a, tasks), _groups(b, tasks)
-    for g, members in ga.items():
-        groups = [members] if sorted(gb.get(g, [])) == sorted(members) else [[t] for t in members]
-        for grp in groups:
-            va = np.mean([a.seed_rates(t) for t in grp], axis=0)
-            vb = np.mean([b.seed_rates(t) for t in grp], axis=0)
-            out.append((len(grp) / len(tasks), va, vb))
-    return out
+    """(weight, A's seed values, B's seed values) per unit of exchangeable seeds: the tasks that
+    either row trained one policy on are one unit (their seeds move together), each other task
+    a unit of its own. A seed's value is its mean rate over the unit's tasks, the weight the
+    unit's share of the tasks."""
+    parent = {t: t for t in tasks}
+
+    def find(t: str) -> str:
+        while parent[t] != t:
+            t = parent[t]
+        return t
+
+    for row in (a, b):
+        for members in _groups(row, tasks).values():
+            for t in members[1:]:
+                parent[find(t)] = find(members[0])
+    units: dict[str, list[str]] = {}
+    for t in tasks:
+        units.setdefault(find(t), []).append(t)
+    return [(len(u) / len(tasks), _seed_values(a, u), _seed_values(b, u)) for u in units.values()]
+
+
+def smallest_p(a: Row, b: Row, tasks: list[str]) -> float:
+    """The smallest one-sided p the permutation test can give these rows: one over the number
+    of ways to split each unit's seeds. At 3 seeds a row, one unit (a mixture policy, or one
+    task) has 20 splits: p >= 0.05, so no verdict at alpha / 2 is possible."""
+    return float(np.prod([1.0 / math.comb(len(va) + len(vb), len(va)) for _, va, vb in _units(a, b, tasks)]))
 
 
 def permutation_test(a: Row, b: Row, tasks: list[str], seed: int = 0, reps: int = REPS) -> tuple[float, float, float]:
@@ -170,28 +204,43 @@ def permutation_test(a: Row, b: Row, tasks: list[str], seed: int = 0, reps: int 
     units = _units(a, b, tasks)
     observed = sum(w * (va.mean() - vb.mean()) for w, va, vb in units)
     df = sum(len(va) + len(vb) - 2 for _, va, vb in units)
-    diff = np.zeros(reps + 1)
-    ss_res = np.zeros(reps + 1)
-    se_scale = 0.0
-    for w, va, vb in units:
+    total = math.prod(math.comb(len(va) + len(vb), len(va)) for _, va, vb in units)
+    exact = total <= reps  # few enough splits: every one of them, not a sample
+    if exact:
+        splits = [list(itertools.combinations(range(len(va) + len(vb)), len(va))) for _, va, vb in units]
+        chosen = [np.array(c) for c in zip(*itertools.product(*splits), strict=True)]  # per unit (total, ka)
+    n = total if exact else reps
+    diff, ss_res, se_scale = np.zeros(n), np.zeros(n), 0.0
+    for u, (w, va, vb) in enumerate(units):
         pooled = np.concatenate([va, vb])
         ka = len(va)
-        perm = np.argsort(rng.random((reps, len(pooled))), axis=1)
-        first = np.vstack([va, pooled[perm[:, :ka]]])  # row 0: the observed labels
-        second = np.vstack([vb, pooled[perm[:, ka:]]])
+        if exact:
+            first_idx = chosen[u]
+            mask = np.ones((n, len(pooled)), bool)
+            np.put_along_axis(mask, first_idx, False, axis=1)
+            second_idx = np.nonzero(mask)[1].reshape(n, -1)
+        else:
+            perm = np.argsort(rng.random((n, len(pooled))), axis=1)
+            first_idx, second_idx = perm[:, :ka], perm[:, ka:]
+            first_idx = np.vstack([np.arange(ka), first_idx[1:]])  # draw 0: the observed labels
+            second_idx = np.vstack([np.arange(ka, len(pooled)), second_idx[1:]])
+        first, second = pooled[first_idx], pooled[second_idx]
         diff += w * (first.mean(axis=1) - second.mean(axis=1))
         ss_res += ((first - first.mean(axis=1, keepdims=True)) ** 2).sum(axis=1)
         ss_res += ((second - second.mean(axis=1, keepdims=True)) ** 2).sum(axis=1)
         se_scale += w * w * (1 / ka + 1 / len(vb))
+    stat = diff / np.sqrt(np.maximum(ss_res / df, 1e-12) * se_scale) if df > 0 else diff
+    # the observed statistic: the split that keeps every seed in its own row
+    obs_diff = observed
     if df > 0:
-        se = np.sqrt(np.maximum(ss_res / df, 1e-12) * se_scale)
-        stat = diff / se
+        obs_ss = sum(((va - va.mean()) ** 2).sum() + ((vb - vb.mean()) ** 2).sum() for _, va, vb in units)
+        obs = obs_diff / math.sqrt(max(obs_ss / df, 1e-12) * se_scale)
     else:
-        stat = diff
-    obs, draws = stat[0], stat[1:]
+        obs = obs_diff
     eps = 1e-9 * max(1.0, abs(obs))
-    p_for = float((1 + np.sum(draws >= obs - eps)) / (reps + 1))
-    p_against = float((1 + np.sum(draws <= obs + eps)) / (reps + 1))
+    # the observed split is among the draws (exactly once when enumerated; draw 0 when sampled)
+    p_for = float(np.sum(stat >= obs - eps) / n)
+    p_against = float(np.sum(stat <= obs + eps) / n)
     return float(observed), p_for, p_against
 
 
@@ -243,6 +292,7 @@ def seed_claim(name: str, a: Row, b: Row, seed: int = 0, reps: int = REPS) -> di
     if not tasks:
         return None
     diff, p_for, p_against = permutation_test(a, b, tasks, seed, reps)
+    floor = smallest_p(a, b, tasks)
     lo, hi, paired = difference_interval(a, b, tasks, seed, reps)
     (ka, na), (kb, nb) = (_pooled(r, tasks) for r in (a, b))
     fisher = fisher_greater(ka, na, kb, nb)
@@ -259,7 +309,12 @@ def seed_claim(name: str, a: Row, b: Row, seed: int = 0, reps: int = REPS) -> di
         "seeds": [sorted({a.n_seeds(t) for t in tasks}), sorted({b.n_seeds(t) for t in tasks})],
         "p": p_for,
         "p_against": p_against,
-        "verdict": verdict(p_for, p_against),
+        "verdict": verdict(p_for, p_against)
+        if floor < ALPHA / 2
+        else (
+            f"not testable with these seeds: the smallest p their splits allow is {floor:.2g}, above alpha / 2; "
+            "add training seeds (one policy for several tasks gives one unit, not one per task)"
+        ),
         "poi": probability_of_improvement(a, b, tasks),
         "trials": f"{ka}/{na} vs {kb}/{nb}",
         "fisher_p": fisher,
