@@ -332,6 +332,11 @@ def publish(paths: list[str | Path], root: Path | None = None) -> Path:
     """Rewrite assets/results/ (ledgers, study report, figures) and the README's results block."""
     from stair_bench.paths import atomic_write
 
+    names = [Path(p).name for p in paths]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(f"two ledgers are named {twice[0]}; merge them first (`stair-bench study merge A B --out "
+                          "C.jsonl`) and publish the merged one")  # fmt: skip
     root = root or Path(__file__).resolve().parents[2]
     readme, results = root / "README.md", root / "assets" / "results"
     if not readme.exists() or not results.is_dir():
@@ -340,11 +345,6 @@ def publish(paths: list[str | Path], root: Path | None = None) -> Path:
     if README_BEGIN not in text or README_END not in text:
         raise ConfigError(f"{readme}: no results markers ({README_BEGIN} ... {README_END}); add them where the "
                           "results summary belongs")  # fmt: skip
-    names = [Path(p).name for p in paths]
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise ConfigError(f"two ledgers are named {twice[0]}; merge them first (`stair-bench study merge A B --out "
-                          "C.jsonl`) and publish the merged one")  # fmt: skip
     ledgers = results / "ledgers"
     ledgers.mkdir(exist_ok=True)
     for p in paths:
