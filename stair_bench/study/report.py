@@ -221,28 +221,35 @@ def plot_rows(rows: dict[str, seedstats.Row], summary: dict[str, Any], out: Path
     plt.close(fig)
 
 
-def archived_lines(records: list[dict[str, Any]]) -> list[str]:
-    old = [r for r in records if not is_current(r)]
-    if not old:
-        return []
+def archived_rows(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per archived row ("v<version>-<profile>:row"): full-protocol counts, tasks, commits."""
     by_row: dict[str, dict[str, Any]] = {}
-    for r in old:
+    for r in records:
+        if is_current(r):
+            continue
         key = f"v{r.get('benchmark_version')}-{r['cell']['profile']}:{r['cell']['row']}"
         b = by_row.setdefault(key, {"k": 0, "n": 0, "tasks": 0, "commits": set(), "recovery": False})
-        for col in (r.get("counts") or {}).get("full", {}).values():
-            b["k"] += col["k"]
-            b["n"] += col["n"]
-            b["tasks"] += 1
-        b["recovery"] |= "recovery" in (r.get("counts") or {})
-        b["commits"] |= set(r.get("commits", []))
+        full = ledger.trials(r, "full")  # counts of an archived record, trials of an older version's
+        b["k"] += sum(bool(t["success"]) for t in full)
+        b["n"] += len(full)
+        b["tasks"] += len({t["task"] for t in full})
+        b["recovery"] |= bool(ledger.trials(r, "recovery"))
+        b["commits"] |= set(r.get("commits") or [str(r.get("commit", "?"))[:7]])
+    return {k: {**b, "commits": sorted(b["commits"])} for k, b in sorted(by_row.items())}
+
+
+def archived_lines(records: list[dict[str, Any]]) -> list[str]:
+    by_row = archived_rows(records)
+    if not by_row:
+        return []
     lines = ["## Archived rows (shown apart: one training seed each, measured before the study ran as code)", "",
              "Counts only, as they were published; no seed-level interval or test is computed from them. "
              "The pooled report below gives their tables under profiles `v0-*`.", "",
              "| row | tasks | full protocol | recovery | commits |", "|---|---|---|---|---|"]  # fmt: skip
-    for key, b in sorted(by_row.items()):
+    for key, b in by_row.items():
         full = f"{b['k']}/{b['n']}" if b["n"] else "-"
         lines.append(f"| {key} | {b['tasks'] or '-'} | {full} | {'yes' if b['recovery'] else '-'} | "
-                     f"{', '.join(sorted(b['commits']))} |")  # fmt: skip
+                     f"{', '.join(b['commits'])} |")  # fmt: skip
     return [*lines, ""]
 
 
@@ -295,6 +302,7 @@ def study_report(paths: list[str | Path], out: str | Path, figures: bool = True)
                            "Success by offset m (capture ranges) with its seed-then-trial bootstrap interval.", "",
                            *recovery_table(by_m), ""]  # fmt: skip
         prefix += archived_lines(records)
+        summary["archived"] = archived_rows(records)
         prefix += ["---", ""]
         full, recovery = pooled_cells(records)
         write_report(full, recovery, tmp, figures, "in the ledgers (every trial pooled: the secondary view)",
@@ -323,9 +331,15 @@ def readme_summary(summary: dict[str, Any]) -> list[str]:
                          f"{'-'.join(map(str, s['seeds']))} |")  # fmt: skip
         lines += ["", *format_seed_claims(summary.get("claims", [])), ""]
     else:
-        lines += ["No cell of this benchmark version is in the published ledgers yet; the archived rows are in "
-                  "`assets/results/study/report.md`.", ""]  # fmt: skip
-    return [*lines, README_END]
+        lines += [f"No cell of benchmark version {summary.get('benchmark_version')} is in the published ledgers yet."]
+    old = {k: b for k, b in (summary.get("archived") or {}).items() if b["n"]}
+    if old:
+        lines += ["", "Archived rows (one training seed per cell, measured before the study ran as code; "
+                  "`assets/results/study/report.md` has their tables and per-trial claims):", "",
+                  "| row | tasks | successes | commits |", "|---|---|---|---|",
+                  *(f"| {k} | {b['tasks']} | {b['k']}/{b['n']} ({100 * b['k'] / b['n']:.0f}%) | "
+                    f"{', '.join(b['commits'])} |" for k, b in old.items())]  # fmt: skip
+    return [*lines, "", README_END]
 
 
 def publish(paths: list[str | Path], root: Path | None = None) -> Path:
