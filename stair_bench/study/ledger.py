@@ -171,6 +171,12 @@ def index(records: list[dict[str, Any]], where: str = "") -> dict[str, dict[str,
         key = cell_id(r)
         if key in out and not same(out[key], r):
             a, b = out[key], r
+            if a.get("spec_hash") != b.get("spec_hash"):
+                specs = "; ".join(f"threads {r['cell'].get('threads')}, {r['cell'].get('protocols')}" for r in (a, b))
+                raise ConfigError(
+                    f"{where}cell {key} was run to two specs ({specs}): they belong to two studies; keep their "
+                    "ledgers apart"
+                )
             raise ConfigError(
                 f"{where}cell {key} has two different records ({_origin(a)}; and {_origin(b)}); keep one: "
                 "they are two measurements of one cell"

@@ -214,8 +214,8 @@ def plot_rows(rows: dict[str, seedstats.Row], summary: dict[str, Any], out: Path
     ax.set_xticks(range(len(names)), [n.replace(":", "\n") for n in names], fontsize=7)
     ax.set_ylim(0, 1)
     ax.set_ylabel("success")
-    ax.set_title("Rows: mean over tasks, 95% interval over seeds and trials; dots: one policy's rate on a task")
-    ax.title.set_fontsize(8)
+    ax.set_title("Success per row: mean over tasks, 95% interval over seeds and trials\n"
+                 "dots: one trained policy's rate on one task", fontsize=8)  # fmt: skip
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
