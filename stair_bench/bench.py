@@ -173,6 +173,8 @@ def bench_policies(
 
     prof = get_profile(profile)
     results: dict[str, object] = {"policy_profile": profile, "torch_threads": torch.get_num_threads()}
+    # the limit beside the speed: this machine's dense fp32 matmul rate, at these threads
+    results["matmul_gflops_per_s"] = matmul_rate()
     with tempfile.TemporaryDirectory() as out:
         path = generate(task, "fluent", 1, out=out, image_size=prof.image_size, progress=False, cameras=prof.cameras)
         for name in policies:
@@ -190,17 +192,53 @@ def bench_policies(
                 loss.backward()
                 opt.step()
                 elapsed += (time.perf_counter() - start) if i >= 2 else 0.0
-            results[f"{name}_train_samples_per_s"] = steps * prof.batch_size / elapsed
+            rate = steps * prof.batch_size / elapsed
+            results[f"{name}_train_samples_per_s"] = rate
+            batch = batches.next()
+            flops = count_flops(lambda m=model, b=batch: m.loss(b).backward()) / prof.batch_size
+            _limit(results, f"{name}_train", flops, rate)
             model.eval()
             obs = batches.next()
             one = {k: obs[k][:1] for k in (model.batch_keys[0], "qpos", "task")}  # the observation alone
             model.act(one)
-            results[f"{name}_infer_ms_per_chunk"] = 1000 / _rate(lambda m=model, o=one: m.act(o), 1.0, warmup=1)
+            chunks = _rate(lambda m=model, o=one: m.act(o), 1.0, warmup=1)
+            results[f"{name}_infer_ms_per_chunk"] = 1000 / chunks
+            frozen = [q for q in model.parameters() if q.requires_grad]
+            for q in frozen:  # (torch's module tracker fails on no-grad calls of trainable modules)
+                q.requires_grad_(False)
+            _limit(results, f"{name}_infer", count_flops(lambda m=model, o=one: m.act(o)), chunks)
+            for q in frozen:
+                q.requires_grad_(True)
             short = dataclasses.replace(prof, max_steps=rollout_steps)
             start = time.perf_counter()
             r = rollout(model, task, spec.task_index[task], EVAL_SEED_BASE, short, torch.device("cpu"))
             results[f"{name}_rollout_steps_per_s"] = r["steps"] / (time.perf_counter() - start)
     return results
+
+
+def matmul_rate(size: int = 1024, seconds: float = 1.0) -> float:
+    """GFLOP/s of a dense fp32 (size x size) matmul here, at torch's current threads."""
+    import torch
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    return 2 * size**3 * _rate(lambda: a @ b, seconds) / 1e9
+
+
+def count_flops(fn: Callable[[], object]) -> float:
+    """FLOPs of one call of `fn` (its matmuls, convolutions and attention, as torch counts them)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return float(counter.get_total_flops())
+
+
+def _limit(results: dict[str, object], key: str, flops: float, per_s: float) -> None:
+    """FLOPs per item, the FLOP/s achieved and its share of the measured matmul rate."""
+    achieved = flops * per_s / 1e9
+    results[f"{key}_mflops_per_item"] = flops / 1e6
+    results[f"{key}_gflops_per_s"] = achieved
+    results[f"{key}_matmul_ratio"] = achieved / float(results["matmul_gflops_per_s"])
 
 
 TARGETS = {"env_overhead_ratio": 0.9, "render_ratio": 0.3, "ik_solves_per_s": 1000.0, "gen_ratio": 0.7}

@@ -81,6 +81,12 @@ def test_bench_policies_measures_training_inference_and_rollout(capsys):
     for name in ("bc", "stair"):
         for figure in ("train_samples_per_s", "infer_ms_per_chunk", "rollout_steps_per_s"):
             assert out[f"{name}_{figure}"] > 0, (name, figure)
+        # the limit beside the speed: FLOPs per item, and the FLOP/s as a share of the matmul rate
+        for part in ("train", "infer"):
+            flops, rate = out[f"{name}_{part}_mflops_per_item"], out[f"{name}_{part}_gflops_per_s"]
+            assert flops > 0 and 0 < out[f"{name}_{part}_matmul_ratio"] < 2
+            assert rate == pytest.approx(out[f"{name}_{part}_matmul_ratio"] * out["matmul_gflops_per_s"])
+    assert out["stair_train_mflops_per_item"] > out["bc_train_mflops_per_item"]  # the DiT does more per sample
     assert main(["bench", "--policies", "nope", "--profile", "smoke"]) == 2
 
 
