@@ -193,7 +193,11 @@ class StairBenchEnv(gym.Env):
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         # mj_step leaves positions and contacts from before its last integration: recompute
         # them, so images, success and the task's tests all see the state that qpos holds.
-        mujoco.mj_forward(self.model, self.data)
+        # Positions (kinematics, contacts) and velocities are all they read; the acceleration
+        # stage (the constraint solver) would be thrown away by the next mj_step, which redoes
+        # it, so it is skipped: trajectories are bit-identical to a full mj_forward here.
+        mujoco.mj_fwdPosition(self.model, self.data)
+        mujoco.mj_fwdVelocity(self.model, self.data)
         warned = [name for i, name in INSTABILITY.items() if self.data.warning[i].number]
         if warned and self.physics_error is None:
             self.physics_error = "; ".join(warned)

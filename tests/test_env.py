@@ -160,3 +160,25 @@ def test_scene_holds_still_under_the_home_targets():
     assert np.linalg.norm(info["object_poses"]["block"][:3] - block0) < 1e-3
     assert np.all(np.linalg.norm(info["tcp_pos"] - tcp0, axis=1) < 1e-3)
     assert np.all(np.isfinite(env.data.qpos)) and np.abs(env.data.qvel).max() < 1e-3
+
+
+@pytest.mark.parametrize("task", ["stack_bowls", "insert_pen_cap"])
+def test_a_step_ends_where_a_full_forward_would_and_the_physics_is_unchanged(task):
+    """env.step recomputes positions, contacts and velocities after its substeps (not the
+    acceleration stage, which the next mj_step redoes): the trajectory, the contacts and the
+    verdicts are bit-identical to stepping with a full mj_forward after every control step."""
+    env = StairBenchEnv(task, obs_mode="state")
+    ref = StairBenchEnv(task, obs_mode="state")
+    env.reset(seed=4)
+    ref.reset(seed=4)
+    rng = np.random.default_rng(1)
+    for _ in range(60):
+        action = (env.robot.home_ctrl + rng.normal(0, 0.05, 14)).astype(np.float32)
+        obs, _, _, _, info = env.step(action)
+        ref.data.ctrl[ref._act] = np.clip(action.astype(np.float64), ref.robot.ctrl_low, ref.robot.ctrl_high)
+        mujoco.mj_step(ref.model, ref.data, nstep=ref.substeps)
+        mujoco.mj_forward(ref.model, ref.data)
+        assert np.array_equal(env.data.qpos, ref.data.qpos) and np.array_equal(env.data.qvel, ref.data.qvel)
+        assert env.data.ncon == ref.data.ncon and np.array_equal(env.data.xpos, ref.data.xpos)
+        assert np.array_equal(obs["state"], ref.privileged_state())
+        assert info["is_success"] == ref.task.evaluate(ref.data).success
