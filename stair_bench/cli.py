@@ -183,7 +183,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     else:
         path = evaluate(args.checkpoint, args.trials, args.device, args.video, workers=args.workers,
                         execution=args.execution, protocol=args.protocol, offsets=offsets,
-                        threads=args.threads)  # fmt: skip
+                        threads=args.threads, batch=args.batch)  # fmt: skip
     print(format_table(json.loads(path.read_text())))
     print(f"wrote {path}")
 
@@ -387,6 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="processes sharing the trials")
     p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
                    help="torch threads per rollout process (the trials depend on it)")  # fmt: skip
+    p.add_argument("--batch", type=int, default=1,
+                   help="envs each process steps side by side, one policy call for all (a trial is the same up "
+                   "to float rounding)")  # fmt: skip
     p.add_argument(
         "--execution",
         default="receding",

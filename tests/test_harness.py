@@ -585,3 +585,34 @@ def test_recovery_lines_pair_each_policy_by_colour_and_tell_data_by_line():
     )
     colours = [recovery_style(f"{p}/fluent", many)["color"] for p in many if not p.startswith("scripted")]
     assert len(set(colours)) == len(colours) and "C7" not in colours  # all distinct, none grey
+
+
+def test_batched_rollouts_draw_each_trials_own_noise_and_differ_only_by_rounding(tmp_path):
+    """K envs stepped side by side with one policy call: each trial's flow noise comes from its
+    own generator, so a batched chunk is the single one up to float rounding (the trials that
+    then differ, differ by the amplification of that rounding in contact-rich physics)."""
+    import torch
+
+    from stair_bench.errors import ConfigError
+    from stair_bench.harness.checkpoint import load_run
+    from stair_bench.harness.evaluate import evaluate
+    from stair_bench.harness.rollout import collate, make_env, observation_batch
+    from stair_bench.harness.train import train
+
+    run = train("baseline", "fluent", ["stack_bowls"], "smoke-state", tmp_path / "runs", tmp_path / "data", "cpu",
+                progress=False)  # fmt: skip
+    model, spec, _, dev = load_run(run, "cpu")
+    env = make_env("stack_bowls", spec.profile)
+    obs, _ = env.reset(seed=7)
+    one = observation_batch(obs, spec.profile.observation, spec.task_index["stack_bowls"], dev, env.task.instruction)
+    single = model.act(one, generator=torch.Generator().manual_seed(3))
+    batched = model.act(collate([one] * 4), generator=[torch.Generator().manual_seed(3) for _ in range(4)])
+    assert batched.shape[0] == 4 and (batched - single).abs().max() < 1e-4
+    other = model.act(one, generator=torch.Generator().manual_seed(4))
+    assert (other - single).abs().max() > 1e-3  # the noise matters: the test above could fail
+    res = json.loads(evaluate(run, 3, "cpu", progress=False, batch=3, protocol="recovery", offsets=(0, 1)).read_text())
+    assert sorted((t["seed"], t["m"]) for t in res["trials"]) == sorted(
+        (s, m) for s in range(1_500_000_000, 1_500_000_003) for m in (0, 1))  # fmt: skip
+    assert res["compute"]["eval"]["batch"] == 3 and all(t["steps"] > 0 for t in res["trials"])
+    with pytest.raises(ConfigError, match="--batch must be"):
+        evaluate(run, 1, "cpu", progress=False, batch=0)

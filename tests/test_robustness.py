@@ -188,15 +188,15 @@ def smoke_run(tmp_path_factory):
 def test_a_killed_eval_keeps_its_trials_and_the_rerun_finishes_only_the_rest(smoke_run, monkeypatch):
     from stair_bench.harness import evaluate as ev
 
-    real, ran = ev._trial, []
+    real, ran = ev._trials, []
 
-    def trial_then_die(job):
+    def trial_then_die(group):
         if len(ran) == 2:
             raise KeyboardInterrupt  # killed after two trials
-        ran.append(job[3])
-        return real(job)
+        ran.extend(job[3] for job in group)
+        return real(group)
 
-    monkeypatch.setattr(ev, "_trial", trial_then_die)
+    monkeypatch.setattr(ev, "_trials", trial_then_die)
     with pytest.raises(KeyboardInterrupt):
         ev.evaluate(smoke_run, trials=4, device="cpu", progress=False)
     assert not (smoke_run / "results.json").exists()
@@ -205,7 +205,7 @@ def test_a_killed_eval_keeps_its_trials_and_the_rerun_finishes_only_the_rest(smo
     with open(smoke_run / ev.JOURNAL, "a") as f:
         f.write('{"key": {"torn')  # and the kill tore a third line
     ran.clear()
-    monkeypatch.setattr(ev, "_trial", lambda job: (ran.append(job[3]), real(job))[1])
+    monkeypatch.setattr(ev, "_trials", lambda group: (ran.extend(j[3] for j in group), real(group))[1])
     path = ev.evaluate(smoke_run, trials=4, device="cpu", progress=False)
     assert len(ran) == 2  # only the two missing trials
     assert not (smoke_run / ev.JOURNAL).exists()  # resume-only: gone once results.json is in

@@ -22,8 +22,16 @@ import torch
 
 from stair_bench.errors import ConfigError
 from stair_bench.harness.checkpoint import load_run
-from stair_bench.harness.recovery import OFFSETS, recovery_rollout, recovery_seeds, recovery_table
-from stair_bench.harness.rollout import ENSEMBLE_DECAY, EXECUTIONS, TemporalEnsemble, observation_batch, rollout, table
+from stair_bench.harness.recovery import OFFSETS, recovery_rollouts, recovery_seeds, recovery_table
+from stair_bench.harness.rollout import (
+    ENSEMBLE_DECAY,
+    EXECUTIONS,
+    TemporalEnsemble,
+    observation_batch,
+    rollout,
+    rollouts,
+    table,
+)
 
 __all__ = ["ENSEMBLE_DECAY", "EVAL_SEED_BASE", "TemporalEnsemble", "evaluate", "observation_batch", "rollout", "table"]
 from stair_bench.locks import exclusive
@@ -41,25 +49,43 @@ def eval_seeds(trials: int) -> list[int]:
 _LOADED: dict = {}
 
 
-def _trial(job: tuple) -> dict:
-    """One rollout (in this process or a worker: the checkpoint is loaded once per process)."""
+def _trials(group: list[tuple]) -> list[dict]:
+    """A group of one task's rollouts, stepped side by side (in this process or a worker: the
+    checkpoint is loaded once per process)."""
     from stair_bench.video import write_video
 
-    checkpoint, device, task, seed, video, execution, m = job
+    checkpoint, device, task, _, video, execution, m = group[0]
     t0 = time.perf_counter()
     if checkpoint not in _LOADED:
         _LOADED[checkpoint] = load_run(checkpoint, device)
     model, spec, _, dev = _LOADED[checkpoint]
+    index = spec.task_index[task]
     if m is None:
-        r = rollout(model, task, spec.task_index[task], seed, spec.profile, dev, video, execution)
+        out = rollouts(model, task, index, [j[3] for j in group], spec.profile, dev, video, execution)
     else:
-        r = recovery_rollout(model, task, spec.task_index[task], seed, m, spec.profile, dev, video, execution)
-    frames = r.pop("_frames")
-    if video and frames:
-        run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
-        write_video(run / "videos" / (f"{task}-{seed}.mp4" if m is None else f"{task}-{seed}-m{m}.mp4"), frames)
-    r["_wall_s"] = time.perf_counter() - t0  # the rollout's seconds (kept out of the trial: runs compare trials)
-    return r
+        out = recovery_rollouts(model, task, index, [(j[3], j[6]) for j in group], spec.profile, dev, video,
+                                execution)  # fmt: skip
+    wall = (time.perf_counter() - t0) / len(group)
+    for r, job in zip(out, group, strict=True):
+        frames = r.pop("_frames")
+        if video and frames:
+            run = Path(checkpoint) if Path(checkpoint).is_dir() else Path(checkpoint).parent
+            seed, jm = job[3], job[6]
+            write_video(run / "videos" / (f"{task}-{seed}.mp4" if jm is None else f"{task}-{seed}-m{jm}.mp4"), frames)
+        r["_wall_s"] = wall  # the rollout's seconds (kept out of the trial: runs compare trials)
+    return out
+
+
+def groups_of(jobs: list[tuple], batch: int) -> list[list[tuple]]:
+    """Consecutive jobs of one task in groups of up to `batch` (one worker steps a group's envs
+    side by side)."""
+    out: list[list[tuple]] = []
+    for job in jobs:
+        if out and len(out[-1]) < batch and out[-1][0][2] == job[2] and (out[-1][0][6] is None) == (job[6] is None):
+            out[-1].append(job)
+        else:
+            out.append([job])
+    return out
 
 
 def evaluate(
@@ -73,6 +99,7 @@ def evaluate(
     protocol: str = "full",
     offsets: tuple[float, ...] = OFFSETS,
     threads: int = DEFAULT_THREADS,
+    batch: int = 1,
 ) -> Path:
     """Roll out a checkpoint on every task it was trained on; writes results.json beside it
     (the recovery protocol: results_recovery.json, `trials` per task and offset).
@@ -80,9 +107,14 @@ def evaluate(
     finished trial goes to the run's trials journal at once, so a killed eval keeps its trials
     and the same command continues; results.json is replaced only when every trial is in.
     `threads`: torch threads per rollout, here or in each worker (the policy's sampling reduces
-    in their order, so they are part of what a trial is)."""
+    in their order, so they are part of what a trial is). `batch`: envs a process steps side by
+    side with one policy call for all of them (a trial is the same up to float rounding)."""
     check_threads(threads)
-    _, spec, step, dev = load_run(checkpoint, device)
+    model, spec, step, dev = load_run(checkpoint, device)
+    if isinstance(batch, bool) or not isinstance(batch, int) or not 1 <= batch <= 256:
+        raise ConfigError(f"--batch must be a whole number from 1 to 256, got {batch!r}")
+    if batch > 1 and not getattr(model, "batched_rollouts", True):
+        raise ConfigError(f"{checkpoint}: its policy keeps one episode's state ({type(model).__name__}); use --batch 1")
     check_rig(spec, checkpoint)
     trials = spec.profile.trials if trials is None else trials
     if trials < 1 or workers < 1:  # checked before anything is written: results.json stays as it was
@@ -102,10 +134,10 @@ def evaluate(
         jobs = [(ck, device, t, s, video, execution, m) for t in spec.tasks for s in recovery_seeds(trials)
                 for m in offsets]  # fmt: skip
     key = {"config_hash": spec.hash, "step": step, "execution": execution, "protocol": protocol, "video": video,
-           "threads": threads}  # fmt: skip
+           "threads": threads, **({"batch": batch} if batch > 1 else {})}  # fmt: skip
     with exclusive(run, "stair-bench eval"), torch_threads(threads):
-        results, seconds = _run_trials(jobs, run / JOURNAL, key, workers, progress, threads)
-        compute = {"rollout_s": seconds, "workers": workers, "threads": threads, **machine(dev.type)}
+        results, seconds = _run_trials(jobs, run / JOURNAL, key, workers, progress, threads, batch)
+        compute = {"rollout_s": seconds, "workers": workers, "threads": threads, "batch": batch, **machine(dev.type)}
         path = _write_results(run, spec, step, execution, results, protocol, compute)
         (run / JOURNAL).unlink(missing_ok=True)  # resume-only: a later eval rolls out again
     return path
@@ -155,7 +187,13 @@ def _read_journal(journal: Path, key: dict, seconds: dict | None = None) -> dict
 
 
 def _run_trials(
-    jobs: list[tuple], journal: Path, key: dict, workers: int, progress: bool, threads: int = DEFAULT_THREADS
+    jobs: list[tuple],
+    journal: Path,
+    key: dict,
+    workers: int,
+    progress: bool,
+    threads: int = DEFAULT_THREADS,
+    batch: int = 1,
 ) -> tuple[list[dict], float]:
     """Every job's trial, in job order: taken from the journal where it already ran, else
     rolled out and appended to the journal (flushed) as it finishes; and the rollouts' total
@@ -170,16 +208,18 @@ def _run_trials(
             log.write("\n")
     with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", disable=not progress) as bar, \
             open(journal, "a") as log:  # fmt: skip
-        n = cap_workers(workers, len(todo), "eval") if workers > 1 and todo else 1
-        stream = results(_trial, todo, n, "eval", lambda: f"{len(done)} finished trials are kept in {journal}",
+        groups = groups_of(todo, batch)
+        n = cap_workers(workers, len(groups), "eval") if workers > 1 and groups else 1
+        stream = results(_trials, groups, n, "eval", lambda: f"{len(done)} finished trials are kept in {journal}",
                          ordered=False, initializer=torch.set_num_threads, initargs=(threads,))  # fmt: skip
-        for _, r in stream:
-            wall = r.pop("_wall_s", 0.0)
-            done[_trial_id(r["task"], r["seed"], r.get("m"))] = r
-            seconds[_trial_id(r["task"], r["seed"], r.get("m"))] = wall
-            log.write(json.dumps({"key": key, "trial": r, "wall_s": wall}) + "\n")
-            log.flush()
-            bar.update(1)
+        for _, group in stream:
+            for r in group:
+                wall = r.pop("_wall_s", 0.0)
+                done[_trial_id(r["task"], r["seed"], r.get("m"))] = r
+                seconds[_trial_id(r["task"], r["seed"], r.get("m"))] = wall
+                log.write(json.dumps({"key": key, "trial": r, "wall_s": wall}) + "\n")
+                log.flush()
+                bar.update(1)
     ids = [_trial_id(j[2], j[3], j[6]) for j in jobs]
     return [done[i] for i in ids], float(sum(seconds.get(i, 0.0) for i in ids))
 

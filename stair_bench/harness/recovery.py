@@ -35,7 +35,7 @@ from stair_bench.demos.handover import (
 )
 from stair_bench.env import StairBenchEnv
 from stair_bench.harness import handover_cache
-from stair_bench.harness.rollout import drive, make_env, table
+from stair_bench.harness.rollout import drive_many, make_env, table
 
 RECOVERY_SEED_BASE = 1_500_000_000
 OFFSETS = (0, 1, 2, 3)
@@ -178,15 +178,33 @@ def scripted_trial(task: str, style: str, seed: int, m: float) -> dict:
 def recovery_rollout(model, task: str, task_index: int, seed: int, m: float, profile, dev, video: bool = False,
                      execution: str = "receding") -> dict:  # fmt: skip
     """One policy trial of the recovery protocol (evaluate's worker calls it)."""
-    env = make_env(task, profile, video)
-    try:
-        record = start(env, seed, m)
-    except NoHandoverError as e:  # the demonstrator failed this seed before the hand-over: recorded, no trial
-        return {**_no_handover(task, env.task.level, seed, m, e), "_frames": []}
-    obs = env.observation()
+    return recovery_rollouts(model, task, task_index, [(seed, m)], profile, dev, video, execution)[0]
+
+
+def recovery_rollouts(model, task: str, task_index: int, trials: list[tuple[int, float]], profile, dev,
+                      video: bool = False, execution: str = "receding") -> list[dict]:  # fmt: skip
+    """Recovery trials (seed, m) of one task, stepped side by side (`drive_many`); a seed whose
+    hand-over the demonstrator never reached is recorded without a trial."""
+    out: list[dict | None] = [None] * len(trials)
+    envs, obs, seeds, records, where = [], [], [], [], []
+    for i, (seed, m) in enumerate(trials):
+        env = make_env(task, profile, video, slot=i)
+        try:
+            record = start(env, seed, m)
+        except NoHandoverError as e:  # the demonstrator failed this seed before the hand-over: no trial
+            out[i] = {**_no_handover(task, env.task.level, seed, m, e), "_frames": []}
+            continue
+        envs.append(env)
+        obs.append(env.observation())
+        seeds.append(seed)
+        records.append(record)
+        where.append(i)
     horizon = recovery_horizon(task) if profile.max_steps is None else min(profile.max_steps, recovery_horizon(task))
-    out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
-    return {"task": task, "level": env.task.level, "seed": seed, **out, "protocol": "recovery", **record}
+    if envs:
+        driven = drive_many(model, envs, obs, task_index, seeds, horizon, profile, dev, video, execution)
+        for i, env, seed, record, r in zip(where, envs, seeds, records, driven, strict=True):
+            out[i] = {"task": task, "level": env.task.level, "seed": seed, **r, "protocol": "recovery", **record}
+    return out  # type: ignore[return-value]
 
 
 def policy_trials(results: list[dict]) -> tuple[list[dict], int]:

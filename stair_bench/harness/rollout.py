@@ -37,11 +37,12 @@ class TemporalEnsemble:
 _ENVS: dict[tuple, StairBenchEnv] = {}  # per process: building one costs ~0.5 s, a reset ~10 ms
 
 
-def make_env(task: str, profile: Profile, video: bool = False) -> StairBenchEnv:
+def make_env(task: str, profile: Profile, video: bool = False, slot: int = 0) -> StairBenchEnv:
     """The env a run's trials use (its track's observations, images and cameras), built once
-    per process and reset by every trial: `reset(seed)` restores everything a trial reads."""
+    per process and reset by every trial: `reset(seed)` restores everything a trial reads.
+    `slot`: which of the envs a batch of trials steps side by side."""
     track = profile.observation
-    key = (task, track["mode"], track["image_size"], tuple(track["cameras"]), video)
+    key = (task, track["mode"], track["image_size"], tuple(track["cameras"]), video, slot)
     if key not in _ENVS:
         _ENVS[key] = StairBenchEnv(
             task,
@@ -63,13 +64,28 @@ def rollout(
     video: bool = False,
     execution: str = "receding",
 ) -> dict:
-    env = make_env(task, profile, video)
-    obs, _ = env.reset(seed=seed)
+    return rollouts(model, task, task_index, [seed], profile, dev, video, execution)[0]
+
+
+def rollouts(
+    model,
+    task: str,
+    task_index: int,
+    seeds: list[int],
+    profile: Profile,
+    dev,
+    video: bool = False,
+    execution: str = "receding",
+) -> list[dict]:
+    """Full-protocol trials of one task at `seeds`, stepped side by side (`drive_many`)."""
+    envs = [make_env(task, profile, video, slot=i) for i in range(len(seeds))]
+    obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds, strict=True)]
+    env = envs[0]
     horizon = (
         env.task.max_episode_steps if profile.max_steps is None else min(profile.max_steps, env.task.max_episode_steps)
     )
-    out = drive(model, env, obs, task_index, seed, horizon, profile, dev, video, execution)
-    return {"task": task, "level": env.task.level, "seed": seed, **out}
+    out = drive_many(model, envs, obs, task_index, seeds, horizon, profile, dev, video, execution)
+    return [{"task": task, "level": env.task.level, "seed": seed, **r} for seed, r in zip(seeds, out, strict=True)]
 
 
 def drive(
@@ -88,45 +104,102 @@ def drive(
     physics error: success, steps, the key conditions ever reached and those still true at the
     end (in a failed trial a grasp reached and lost is a drop, or a release off target), and
     the pose error when the alignment region was first entered (None if never) and at the end."""
+    return drive_many(model, [env], [obs], task_index, [seed], horizon, profile, dev, video, execution)[0]
+
+
+class _Trial:
+    """One env's trial inside `drive_many`: its queue or ensemble, noise and partial credit."""
+
+    def __init__(self, env: StairBenchEnv, obs: dict, seed: int, dev) -> None:
+        self.env, self.obs = env, obs
+        self.ensemble, self.queue, self.frames = TemporalEnsemble(), [], []
+        self.success, self.terminated, self.steps = False, False, 0
+        # How far a trial got, for partial credit: each key condition ever true, alignment reached.
+        self.reached = dict.fromkeys([*env.task.key_conditions(env.data), "alignment"], False)
+        self.generator = torch.Generator(device=dev).manual_seed(seed)  # the trial's own noise
+        self.entry_error, self.now = None, {}
+
+    def running(self, horizon: int) -> bool:
+        return self.steps < horizon and not self.success and not self.terminated
+
+    def result(self) -> dict:
+        env = self.env
+        return {
+            "success": self.success,
+            "steps": self.steps,
+            "reached": self.reached,
+            "final_conditions": {k: bool(v) for k, v in self.now.items()},
+            "entry_pose_error": self.entry_error,
+            "final_pose_error": [float(x) for x in env.task.pose_error(env.data)],
+            **({"physics_error": env.physics_error} if env.physics_error else {}),
+            "_frames": self.frames,
+        }
+
+
+def drive_many(
+    model,
+    envs: list[StairBenchEnv],
+    obs: list[dict[str, np.ndarray]],
+    task_index: int,
+    seeds: list[int],
+    horizon: int,
+    profile: Profile,
+    dev,
+    video: bool = False,
+    execution: str = "receding",
+) -> list[dict]:
+    """`drive` for K envs of one task in lockstep: one batched policy call per control step for
+    the envs that need a new chunk. Each trial keeps its own noise generator (its flow noise is
+    drawn from it alone), so a trial is the one `drive` runs up to float rounding: a batched
+    matrix product may round otherwise than a product of one row."""
     track = profile.observation
     if execution not in EXECUTIONS:
         raise ConfigError(f"execution must be one of {list(EXECUTIONS)}, got {execution!r}")
     replan = model.steps_per_chunk if execution == "receding" else 1
     model.reset()
-    ensemble = TemporalEnsemble()
-    success, steps, frames, queue = False, 0, [], []
-    # How far a trial got, for partial credit: each key condition ever true, alignment reached.
-    reached = dict.fromkeys([*env.task.key_conditions(env.data), "alignment"], False)
-    generator = torch.Generator(device=dev).manual_seed(seed)
-    terminated, entry_error, now = False, None, {}
-    while steps < horizon and not success and not terminated:
-        if steps % replan == 0:
-            batch = observation_batch(obs, track, task_index, dev, env.task.instruction)
-            chunk = model.act(batch, generator=generator)[0].cpu().numpy()
-            if execution == "ensemble":
-                ensemble.add(steps, chunk)
-            else:
-                queue = list(chunk[:replan])
-        action = ensemble.action(steps) if execution == "ensemble" else queue.pop(0)
-        obs, _, terminated, _, info = env.step(action.astype(np.float32))
-        steps += 1
-        if video:
-            frames.append(env.render())
-        success = bool(info["is_success"])
-        now = {**env.task.key_conditions(env.data), "alignment": env.task.in_alignment(env.data)}
-        reached = {k: reached[k] or bool(v) for k, v in now.items()}
-        if entry_error is None and now["alignment"]:
-            entry_error = [float(x) for x in env.task.pose_error(env.data)]
-    return {
-        "success": success,
-        "steps": steps,
-        "reached": reached,
-        "final_conditions": {k: bool(v) for k, v in now.items()},
-        "entry_pose_error": entry_error,
-        "final_pose_error": [float(x) for x in env.task.pose_error(env.data)],
-        **({"physics_error": env.physics_error} if env.physics_error else {}),
-        "_frames": frames,
-    }
+    trials = [_Trial(e, o, s, dev) for e, o, s in zip(envs, obs, seeds, strict=True)]
+    step = 0
+    while any(t.running(horizon) for t in trials):
+        live = [t for t in trials if t.running(horizon)]
+        if step % replan == 0:  # every live trial replans at the same steps: they started together
+            batch = collate([observation_batch(t.obs, track, task_index, dev, t.env.task.instruction) for t in live])
+            gens = [t.generator for t in live]
+            chunks = model.act(batch, generator=gens if len(gens) > 1 else gens[0]).cpu().numpy()
+            for t, chunk in zip(live, chunks, strict=True):
+                if execution == "ensemble":
+                    t.ensemble.add(step, chunk)
+                else:
+                    t.queue = list(chunk[:replan])
+        for t in live:
+            env = t.env
+            action = t.ensemble.action(step) if execution == "ensemble" else t.queue.pop(0)
+            t.obs, _, t.terminated, _, info = env.step(action.astype(np.float32))
+            t.steps += 1
+            if video:
+                t.frames.append(env.render())
+            t.success = bool(info["is_success"])
+            t.now = {**env.task.key_conditions(env.data), "alignment": env.task.in_alignment(env.data)}
+            t.reached = {k: t.reached[k] or bool(v) for k, v in t.now.items()}
+            if t.entry_error is None and t.now["alignment"]:
+                t.entry_error = [float(x) for x in env.task.pose_error(env.data)]
+        step += 1
+    return [t.result() for t in trials]
+
+
+def collate(batches: list[dict[str, Any]]) -> dict[str, Any]:
+    """Inference batches of one (`observation_batch`) as one batch: tensors concatenated, the
+    instruction lists joined, the camera order kept."""
+    if len(batches) == 1:
+        return batches[0]
+    out: dict[str, Any] = {}
+    for key, value in batches[0].items():
+        if isinstance(value, torch.Tensor):
+            out[key] = torch.cat([b[key] for b in batches])
+        elif key == "instruction":
+            out[key] = [x for b in batches for x in b[key]]
+        else:
+            out[key] = value
+    return out
 
 
 def observation_batch(

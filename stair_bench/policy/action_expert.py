@@ -106,11 +106,22 @@ class FlowMatching:
 
     @torch.no_grad()
     def sample(
-        self, model: ActionExpert, context: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        model: ActionExpert,
+        context: torch.Tensor,
+        generator: torch.Generator | list[torch.Generator] | None = None,
     ) -> torch.Tensor:
-        """A chunk per context: Euler steps from noise (s = 0) to data (s = 1)."""
+        """A chunk per context: Euler steps from noise (s = 0) to data (s = 1). `generator`: one
+        for the batch, or one per context (a batch of rollouts, each drawing its own noise as it
+        would alone)."""
         b = context.shape[0]
-        x = torch.randn(b, model.horizon, model.action_dim, generator=generator, device=context.device)
+        shape = (model.horizon, model.action_dim)
+        if isinstance(generator, (list, tuple)):
+            if len(generator) != b:
+                raise ValueError(f"{len(generator)} generators for a batch of {b}")
+            x = torch.cat([torch.randn(1, *shape, generator=g, device=context.device) for g in generator])
+        else:
+            x = torch.randn(b, *shape, generator=generator, device=context.device)
         ds = 1.0 / self.steps
         for k in range(self.steps):
             s = torch.full((b,), k * ds, device=context.device)

@@ -94,6 +94,8 @@ class LeRobotAdapter(Policy):
             obs["task"] = list(batch["instruction"])
         return obs
 
+    batched_rollouts = False  # LeRobot's select_action keeps one batch's action queue: one env at a time
+
     @torch.no_grad()
     def act(self, batch: dict[str, Any], generator: torch.Generator | None = None) -> torch.Tensor:
         action = self.outside.select_action(self.observation(batch))
