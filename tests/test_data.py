@@ -12,6 +12,7 @@ import time
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from stair_bench.cli import main
 from stair_bench.data.dataset import DemoDataset
@@ -318,3 +319,23 @@ def test_a_file_from_another_demonstrator_version_is_refused_with_the_reason(tmp
     path = header_mismatch_file(tmp_path / "deliberate.h5", header, "demonstrator")
     with h5py.File(path, "r") as f, pytest.raises(DatasetError, match=r"older demonstrator.*DEMONSTRATOR_VERSION"):
         check_header(f, path, header)
+
+
+def test_batches_without_frames_are_gathered_value_for_value_as_items_stack(state_file, image_file):
+    """The state track's batches come from array indexing (`DemoDataset.gather`): the same
+    values, dtypes and order as stacking the items, across datasets of other lengths."""
+    from stair_bench.data.dataset import DemoDataset
+    from stair_bench.data.resample import ResampleConfig
+    from stair_bench.harness.data import Batches
+
+    keys = DemoDataset.GATHERED
+    sets = [DemoDataset(p, horizon=8, cameras=[], state_slots=8) for p in (state_file, image_file)]
+    batches = Batches(sets, ResampleConfig(), 64, 0, keys, [0, 3])
+    idx = np.random.default_rng(2).integers(0, len(batches), 64)
+    fast = batches._gather(idx)
+    items = [batches.dataset[int(i)] for i in idx]
+    for k in keys:
+        slow = torch.stack([it[k] for it in items])
+        assert fast[k].dtype == slow.dtype and torch.equal(fast[k], slow), k
+    drawn = Batches(sets, ResampleConfig(), 64, 0, keys, [0, 3]).next()
+    assert set(drawn) >= set(keys) and drawn["task"].tolist().count(3) > 0  # both datasets drawn

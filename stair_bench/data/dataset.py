@@ -140,6 +140,55 @@ class DemoDataset(torch.utils.data.Dataset):
         return item
 
 
+    #: what `gather` assembles without reading a frame
+    GATHERED = ("qpos", "gripper_width", "actions", "action_mask", "phase", "key_weight", "state", "state_clip")
+
+    def _flat(self) -> dict[str, np.ndarray]:
+        """Every demo's per-frame arrays end to end, with each demo's first frame and length."""
+        if getattr(self, "_flat_cache", None) is None:
+            names = ["obs/qpos", "obs/gripper_width", "actions", "phase", "key_weight"]
+            if self.demos and "obs/state" in self.demos[0]:
+                names.append("obs/state")
+            flat = {k: np.concatenate([d[k] for d in self.demos]) for k in names}
+            lengths = np.array([len(d["actions"]) for d in self.demos])
+            flat["start"] = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+            flat["length"] = lengths
+            self._flat_cache = flat
+        return self._flat_cache
+
+    def gather(self, ks: np.ndarray, keys: Sequence[str]) -> dict[str, torch.Tensor]:
+        """Samples `ks` as a batch of `keys` (each of `GATHERED`), by array indexing: what
+        stacking `self[k]` gives, value for value and dtype for dtype, without a Python loop
+        per sample."""
+        f = self._flat()
+        demo, t = self.index[ks, 0], self.index[ks, 1]
+        start, n = f["start"][demo], f["length"][demo]
+        frame = start + t
+        steps = t[:, None] + np.arange(self.horizon)
+        out: dict[str, torch.Tensor] = {}
+        for key in keys:
+            if key == "qpos":
+                out[key] = torch.from_numpy(f["obs/qpos"][frame])
+            elif key == "gripper_width":
+                out[key] = torch.from_numpy(f["obs/gripper_width"][frame])
+            elif key == "actions":
+                out[key] = torch.from_numpy(f["actions"][start[:, None] + np.minimum(steps, n[:, None] - 1)])
+            elif key == "action_mask":
+                out[key] = torch.from_numpy(steps < n[:, None])
+            elif key == "phase":
+                out[key] = torch.from_numpy(f["phase"][frame].astype(np.int64))
+            elif key == "key_weight":
+                out[key] = torch.from_numpy(f["key_weight"][frame].astype(np.float32))
+            elif key == "state":
+                out[key] = torch.from_numpy(f["obs/state"][frame])
+            elif key == "state_clip":
+                clip = start[:, None] + np.clip(t[:, None] + self.clip_offsets, 0, n[:, None] - 1)
+                out[key] = torch.from_numpy(np.concatenate([f["obs/state"][clip], f["obs/qpos"][clip]], -1))
+            else:
+                raise KeyError(key)
+        return out
+
+
 def read_frame(ds, t: int) -> np.ndarray:
     """Frame t of a one-chunk-per-frame image dataset. Reads and inflates the stored chunk
     directly when it is plain gzip (what `generate` writes): ~10x less overhead than h5py's

@@ -152,13 +152,31 @@ class Batches:
         if replaces is not None:
             self.keys = tuple(k for k in self.keys if k != replaces)
 
+    def _gather(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        """The batch of samples `idx` (ConcatDataset numbering), dataset by dataset, in order."""
+        bounds = np.asarray(self.dataset.cumulative_sizes)
+        which = np.searchsorted(bounds, idx, side="right")
+        local = idx - np.concatenate([[0], bounds[:-1]])[which]
+        parts = {i: self.dataset.datasets[i].gather(local[which == i], self.keys) for i in np.unique(which)}
+        out = {}
+        for k in self.keys:
+            first = next(iter(parts.values()))[k]
+            value = first.new_empty((len(idx), *first.shape[1:]))
+            for i, part in parts.items():
+                value[torch.from_numpy(np.nonzero(which == i)[0])] = part[k]
+            out[k] = value
+        return out
+
     def next(self) -> dict[str, torch.Tensor]:
         if self.p is None:
             idx = self.rng.integers(0, len(self.dataset), self.batch_size)
         else:
             idx = self.rng.choice(len(self.dataset), self.batch_size, p=self.p)
-        items = [self.dataset[int(i)] for i in idx]
-        batch = {k: torch.stack([it[k] for it in items]) for k in self.keys}
+        if all(k in DemoDataset.GATHERED for k in self.keys):  # no frame to read: array indexing
+            batch = self._gather(np.asarray(idx))
+        else:
+            items = [self.dataset[int(i)] for i in idx]
+            batch = {k: torch.stack([it[k] for it in items]) for k in self.keys}
         rows = torch.from_numpy(np.asarray(idx))
         for key, values in self.attached.items():
             batch[key] = values[rows.to(values.device)]
