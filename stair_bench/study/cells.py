@@ -69,10 +69,10 @@ def run_cell(cell: Cell, out: str | Path, data_dir: str | Path | None = None) ->
         no_handover = 0
         for name, protocol in cell.protocols:
             t0 = time.perf_counter()
-            path = _reusable(run, name, protocol, cell.threads)
+            path = _reusable(run, name, protocol, cell.threads, cell.batch)
             if path is None:
                 path = evaluate(run, protocol.trials, cell.device, progress=False, workers=1, protocol=name,
-                                offsets=protocol.offsets or (0,), threads=cell.threads)  # fmt: skip
+                                offsets=protocol.offsets or (0,), threads=cell.threads, batch=cell.batch)  # fmt: skip
             res = json.loads(path.read_text())
             wall[name] = time.perf_counter() - t0
             outcomes[name] = columns(res["trials"], name)
@@ -124,7 +124,7 @@ def weights_digest(run: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def _reusable(run: Path, protocol: str, spec, threads: int) -> Path | None:
+def _reusable(run: Path, protocol: str, spec, threads: int, batch: int = 1) -> Path | None:
     """The run's results file for `protocol` if it was written for this run's checkpoint with
     the trials, offsets and threads the cell asks for (a cell that died between protocols)."""
     from stair_bench.harness.checkpoint import checkpoint_file, read_checkpoint
@@ -149,6 +149,7 @@ def _reusable(run: Path, protocol: str, spec, threads: int) -> Path | None:
         and res.get("execution") == "receding"
         and res.get("train_steps") == state.get("step")
         and res.get("compute", {}).get("eval", {}).get("threads") == threads
+        and res.get("compute", {}).get("eval", {}).get("batch", 1) == batch
         and got == expected
     )
     return path if ok else None

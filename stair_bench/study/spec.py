@@ -98,6 +98,7 @@ class Settings:
     seeds: tuple[int, ...]
     tasks: tuple[str, ...] = ()  # empty: the six paper tasks
     threads: int = DEFAULT_THREADS  # torch threads per cell, for training and rollouts
+    batch: int = 1  # envs a cell steps side by side with one policy call (eval --batch); part of its trials
     device: str = ""  # cpu, cuda or auto; empty: the profile's (`config.default_device`)
     description: str = ""
 
@@ -106,6 +107,8 @@ class Settings:
         _check_tasks(self.tasks)
         if not 1 <= self.threads <= 1024:
             raise ConfigError(f"threads must be from 1 to 1024, got {self.threads}")
+        if not 1 <= self.batch <= 256:
+            raise ConfigError(f"batch must be from 1 to 256, got {self.batch}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +125,7 @@ class Cell:
     protocols: tuple[tuple[str, Protocol], ...]
     threads: int
     device: str
+    batch: int = 1
 
     @property
     def id(self) -> str:
@@ -132,6 +136,7 @@ class Cell:
         return {"id": self.id, "study": self.study, "row": self.row, "policy": self.policy, "data": self.data,
                 "profile": self.profile, "tasks": list(self.tasks), "seed": self.seed,
                 "protocols": {n: p.to_dict() for n, p in self.protocols}, "threads": self.threads,
+                **({"batch": self.batch} if self.batch > 1 else {}),
                 "device": self.device, "benchmark_version": BENCHMARK_VERSION}  # fmt: skip
 
     @property
@@ -179,7 +184,7 @@ class Study:
                     continue
                 for g in groups:
                     out.append(Cell(self.name, row.name, row.policy, row.data, profile, g, seed, protocols,
-                                    s.threads, device))  # fmt: skip
+                                    s.threads, device, s.batch))  # fmt: skip
         return out
 
 
