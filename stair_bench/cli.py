@@ -313,6 +313,10 @@ def cmd_study(args: argparse.Namespace) -> None:
         path = Path(args.ledger) if args.ledger else out / "ledger.jsonl"
         if args.dry_run:
             from stair_bench.study.costs import estimate
+            from stair_bench.study.executors import EXECUTORS
+
+            if args.executor not in EXECUTORS or not 1 <= args.workers <= 4096:
+                raise ConfigError(f"--executor must be one of {list(EXECUTORS)} and --workers from 1 to 4096")
 
             todo, have = plan(study, path, args.only)
             records = ledger.read(path) if path.exists() else []
@@ -330,8 +334,10 @@ def cmd_study(args: argparse.Namespace) -> None:
         n, dropped = merge(args.ledgers, args.out)
         print(f"wrote {args.out} ({n} records; {dropped} duplicates dropped)")
     elif args.study_command == "report":
-        from stair_bench.study.report import publish, study_report
+        from stair_bench.study.report import check_publish, publish, study_report
 
+        if args.publish:
+            check_publish(args.ledgers)  # before anything is written
         path, _ = study_report(args.ledgers, args.out)
         print(f"wrote {path}")
         if args.publish:

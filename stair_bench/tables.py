@@ -72,6 +72,10 @@ def parse_table(cls: type[T], table: Any, where: str, name: str) -> T:
         if not ok:
             raise ConfigError(f"{where}: [{name}] {key} must be {_kind(hints[field.name])}, got {value!r}")
         kwargs[field.name] = converted
+    required = [k for k, f in fields.items() if f.default is dataclasses.MISSING
+                and f.default_factory is dataclasses.MISSING and f.name not in kwargs]  # fmt: skip
+    if required:
+        raise ConfigError(f"{where}: [{name}] lacks {', '.join(repr(k) for k in required)}; add it")
     try:
         return cls(**kwargs)
     except ConfigError as e:

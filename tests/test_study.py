@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -221,7 +222,7 @@ def test_a_torn_last_line_is_skipped_and_the_next_append_starts_its_own_line(smo
     ledger.append(path, rs[2])
     assert [r["cell"]["id"] for r in ledger.read(path)] == [rs[0]["cell"]["id"], rs[2]["cell"]["id"]]
     path.write_text("not json\n" + path.read_text())
-    with pytest.raises(ConfigError, match="line 1 is not JSON"):
+    with pytest.raises(ConfigError, match="line 1 is not a ledger record"):
         ledger.read(path)
     # a whole last record whose newline an editor stripped is kept, not cut as torn
     whole = tmp_path / "w.jsonl"
@@ -271,6 +272,7 @@ def test_publish_rewrites_the_results_folder_and_the_readme_block_only(smoke_run
     (root / "README.md").write_text("no markers")
     with pytest.raises(ConfigError, match="no results markers"):
         publish([out / "ledger.jsonl"], root)
+    (root / "README.md").write_text(f"{README_BEGIN}\n{README_END}\n")
     other = tmp_path / "elsewhere" / "ledger.jsonl"
     other.parent.mkdir()
     shutil.copy(out / "ledger.jsonl", other)
@@ -320,3 +322,103 @@ def test_threads_are_part_of_a_run_and_of_its_evaluation(tmp_path):
     with pytest.raises(ConfigError, match="--threads must be"):
         evaluate(one, 1, "cpu", progress=False, threads=0)
     shutil.rmtree(tmp_path / "runs")
+
+
+# --- hostile input: each class a fresh adversary found, one test per class ------------------
+def test_a_report_never_deletes_what_is_not_an_earlier_report(smoke_run, tmp_path, capsys):
+    out, _ = smoke_run
+    study = tmp_path / "study"
+    shutil.copytree(out, study)
+    lg = study / "ledger.jsonl"
+    for target, message in ((study, "holds the ledger"), (lg, "is a file")):
+        assert main(["study", "report", str(lg), "--out", str(target)]) == 2
+        assert message in capsys.readouterr().err
+    assert lg.is_file() and (study / "runs").is_dir()  # untouched
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "mine.txt").write_text("keep")
+    assert main(["study", "report", str(lg), "--out", str(other)]) == 2
+    assert "not a study report" in capsys.readouterr().err and (other / "mine.txt").read_text() == "keep"
+    rep = tmp_path / "rep"
+    for _ in range(2):  # an earlier report is replaced whole
+        assert main(["study", "report", str(lg), "--out", str(rep)]) == 0
+    assert (rep / "report.md").exists() and oct(rep.stat().st_mode & 0o777) != "0o700"
+
+
+def test_a_ledger_flag_on_a_file_that_is_no_ledger_is_refused_and_the_file_kept(tmp_path, capsys):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my precious notes")  # one line, no newline: not the start of a record
+    assert main(["study", "run", str(SMOKE), "--out", str(tmp_path / "o"), "--ledger", str(notes), "--quiet"]) == 2
+    assert "not a ledger record" in capsys.readouterr().err and notes.read_text() == "my precious notes"
+    deep = tmp_path / "deep.jsonl"
+    deep.write_text("[" * 100_000 + "]" * 100_000 + "\n")
+    assert main(["study", "merge", str(deep), "--out", str(tmp_path / "m.jsonl")]) == 2
+    assert "nested too deeply" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [("", "lacks 'name'"), (MINIMAL.replace('policy = "baseline"\n', ""), "lacks 'policy'"),
+     (MINIMAL + "\n[[rows]]\n", "lacks 'policy'"), (MINIMAL.replace("seeds = [0]", "seeds = [0]\n[[rows]]"), "lacks")],
+)  # fmt: skip
+def test_a_study_file_missing_a_required_key_names_it(tmp_path, capsys, text, message):
+    path = _write(tmp_path, text)
+    assert main(["study", "run", str(path), "--out", str(tmp_path / "o"), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_a_pipe_for_a_study_file_or_a_preset_is_refused_not_waited_on(tmp_path, capsys):
+    import os
+
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    assert main(["study", "run", str(fifo), "--out", str(tmp_path / "o"), "--dry-run"]) == 2
+    assert "not a regular file" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b'x = "\xff"\n')
+    path = _write(tmp_path, MINIMAL.replace('policy = "baseline"', f'policy = "{bad}"'))
+    assert main(["study", "run", str(path), "--out", str(tmp_path / "o"), "--dry-run"]) == 2
+    assert "not UTF-8" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda r: r["cell"].pop("policy"),
+        lambda r: r["cell"].__setitem__("policy", 5),
+        lambda r: r.__setitem__("benchmark_version", "0"),
+        lambda r: r["outcomes"]["full"]["stack_bowls"]["reached"].__setitem__("grasped", [1]),
+        lambda r: r["outcomes"]["recovery"]["stack_bowls"].__setitem__("m", ["a", "b"]),
+        lambda r: r["outcomes"]["recovery"]["stack_bowls"].__setitem__("handover_failed", []),
+        lambda r: r["outcomes"].__setitem__("full", {"no_such_task": r["outcomes"]["full"]["stack_bowls"]}),
+    ],
+)
+def test_a_record_a_report_could_not_read_is_refused_when_read(smoke_run, tmp_path, capsys, edit):
+    _, records = smoke_run
+    bad = json.loads(json.dumps(records["smoke-state:baseline/fluent:stack_bowls:seed0"]))
+    edit(bad)
+    path = tmp_path / "l.jsonl"
+    path.write_text(json.dumps(bad) + "\n")
+    assert main(["study", "report", str(path), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and not (tmp_path / "r").exists()
+
+
+def test_ctrl_c_stops_the_driver_and_its_cells_at_once(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "stair_bench.cli", "study", "run", str(SMOKE), "--out", str(tmp_path), "--workers", "2",
+         "--quiet"], stderr=subprocess.PIPE, text=True, env=dict(os.environ),
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not list((tmp_path / "runs").glob("*")) and time.monotonic() < deadline:
+        time.sleep(0.2)  # until a cell is training
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=30) == 130
+    assert "interrupted" in proc.stderr.read()

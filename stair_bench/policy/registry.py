@@ -105,9 +105,12 @@ def load_preset(name: str) -> Preset:
     if not path.exists():
         names = sorted(p.stem for p in presets_dir().glob("*.toml"))
         raise UnknownNameError("policy", name, names)
+    if not path.is_file():
+        raise ConfigError(f"{path}: not a regular file; give a preset .toml file")
     try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start}); save it as UTF-8") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
     return parse_preset(data, path.stem, str(path))

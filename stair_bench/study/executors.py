@@ -75,7 +75,14 @@ def local(cells: list[Cell], out: Path, data_dir: Path, workers: int, started=No
                 yield futures[f], record, error
         clean = True
     finally:
+        processes = list(getattr(pool, "_processes", {}).values())
         pool.shutdown(wait=clean, cancel_futures=not clean)
+        if not clean:  # Ctrl-C, a kill of the driver's loop, an error: the running cells stop too
+            for proc in processes:  # (their checkpoints and trial journals keep what they did)
+                if proc.is_alive():
+                    proc.terminate()
+            for proc in processes:
+                proc.join(timeout=10)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)

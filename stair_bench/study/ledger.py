@@ -31,8 +31,11 @@ def cell_id(record: dict[str, Any]) -> str:
 
 
 def read(path: str | Path) -> list[dict[str, Any]]:
-    """Every record of a ledger, checked; a torn last line (a kill mid-append) is skipped."""
+    """Every record of a ledger, checked; a torn last line (a kill mid-append: the start of a
+    record) is skipped. Anything else that is not a record is an error, never skipped."""
     path = Path(path)
+    if path.exists() and not path.is_dir() and not path.is_file():
+        raise ConfigError(f"{path}: not a regular file (a pipe or a device); give a ledger file")
     try:
         text = path.read_bytes().decode("utf-8")
     except FileNotFoundError:
@@ -48,32 +51,44 @@ def read(path: str | Path) -> list[dict[str, Any]]:
             continue
         try:
             record = json.loads(line)
-        except json.JSONDecodeError as e:
-            if i == len(lines) - 1:  # torn last line: the append that a kill interrupted
+        except (json.JSONDecodeError, RecursionError) as e:
+            if i == len(lines) - 1 and _torn(line):  # the append that a kill interrupted
                 continue
-            raise ConfigError(f"{path}: line {i + 1} is not JSON ({e}); the ledger is damaged") from None
+            reason = "nested too deeply" if isinstance(e, RecursionError) else str(e)
+            raise ConfigError(
+                f"{path}: line {i + 1} is not a ledger record ({reason}); the ledger is damaged"
+            ) from None
         check(record, f"{path}: line {i + 1}")
         records.append(record)
     return records
 
 
+def _torn(line: str) -> bool:
+    """Whether a last line is the start of a record cut short (records begin `{"`)."""
+    return line.startswith('{"') and len(line) > 2
+
+
 def check(record: Any, where: str) -> None:
-    """A one-line error naming what a record lacks; the report counts only what trials record."""
+    """A one-line error naming what a record lacks or holds of the wrong type: a report counts
+    only what trials record, and never meets a field it cannot read."""
     if not isinstance(record, dict) or record.get("format") != LEDGER_FORMAT:
         raise ConfigError(f"{where}: not a ledger record of format {LEDGER_FORMAT}")
     cell = record.get("cell")
-    if not isinstance(cell, dict) or not all(k in cell for k in ("id", "row", "profile", "tasks", "seed")):
-        raise ConfigError(f"{where}: its cell lacks id, row, profile, tasks or seed")
+    names = ("id", "row", "profile", "policy", "data")
+    if not isinstance(cell, dict) or not all(k in cell for k in (*names, "tasks", "seed")):
+        raise ConfigError(f"{where}: its cell lacks one of {', '.join((*names, 'tasks', 'seed'))}")
     if not (
         _is_int(cell["seed"])
-        and all(isinstance(cell[k], str) for k in ("id", "row", "profile"))
+        and all(isinstance(cell[k], str) and cell[k] for k in names)
         and isinstance(cell["tasks"], list)
         and cell["tasks"]
         and all(isinstance(t, str) for t in cell["tasks"])
     ):
         raise ConfigError(
-            f"{where}: its cell's seed must be an integer, id, row and profile text, tasks a list of names"
+            f"{where}: its cell's seed must be an integer, {', '.join(names)} text, tasks a list of names"
         )
+    if not _is_int(record.get("benchmark_version")):
+        raise ConfigError(f"{where}: benchmark_version must be an integer")
     body = record.get("counts") if record.get("archived") else record.get("outcomes")
     if not isinstance(body, dict):
         raise ConfigError(f"{where}: no {'counts' if record.get('archived') else 'outcomes'}")
@@ -81,11 +96,17 @@ def check(record: Any, where: str) -> None:
         if protocol not in ("full", "recovery") or not isinstance(tasks, dict):
             raise ConfigError(f"{where}: protocol {protocol!r} is not full or recovery")
         for task, col in tasks.items():
+            if task not in cell["tasks"]:
+                raise ConfigError(f"{where}: {protocol} has trials of {task!r}, not one of its cell's tasks")
             _check_column(col, protocol, bool(record.get("archived")), f"{where}, {protocol} {task}")
 
 
 def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_offset(m: Any) -> bool:
+    return isinstance(m, (int, float)) and not isinstance(m, bool) and 0 <= m <= 100
 
 
 def _check_column(col: Any, protocol: str, archived: bool, where: str) -> None:
@@ -94,23 +115,40 @@ def _check_column(col: Any, protocol: str, archived: bool, where: str) -> None:
     if not isinstance(col, dict) or col.get("level") not in LEVELS:
         raise ConfigError(f"{where}: level must be one of {list(LEVELS)}")
     if archived:
-        counts = [col.get("m", {}).values()] if protocol == "recovery" else [[[col.get("k"), col.get("n")]]]
-        for kn in (x for group in counts for x in group):
-            if not (isinstance(kn, list) and len(kn) == 2 and all(isinstance(v, int) for v in kn)
-                    and 0 <= kn[0] <= kn[1]):  # fmt: skip
+        if protocol == "recovery":
+            by_m = col.get("m")
+            if not isinstance(by_m, dict) or not by_m:
+                raise ConfigError(f"{where}: m must map offsets to [successes, trials]")
+            for key in by_m:
+                try:
+                    ok = _is_offset(float(key))
+                except ValueError:
+                    ok = False
+                if not ok:
+                    raise ConfigError(f"{where}: offset {key!r} is not a number from 0 to 100")
+            counts = list(by_m.values())
+        else:
+            counts = [[col.get("k"), col.get("n")]]
+        for kn in counts:
+            if not (isinstance(kn, list) and len(kn) == 2 and all(_is_int(v) for v in kn) and 0 <= kn[0] <= kn[1]):
                 raise ConfigError(f"{where}: {kn!r} is not [successes, trials]")
         return
     n = len(col.get("success", []) or [])
     if not n:
         raise ConfigError(f"{where}: no trials")
-    need = ["seed", "success", "steps", *(["m"] if protocol == "recovery" else [])]
+    need = ["seed", "success", "steps", *(["m", "handover_failed"] if protocol == "recovery" else [])]
     for key in need:
         if not isinstance(col.get(key), list) or len(col[key]) != n:
             raise ConfigError(f"{where}: column {key!r} is missing or not {n} long")
-    if any(v not in (0, 1) or isinstance(v, bool) for v in col["success"]):
-        raise ConfigError(f"{where}: success must be 0 or 1 per trial")
+    reached = col.get("reached", {})
+    if not isinstance(reached, dict) or any(not isinstance(v, list) or len(v) != n for v in reached.values()):
+        raise ConfigError(f"{where}: reached must map each key condition to {n} values")
+    if any(v not in (0, 1) or isinstance(v, bool) for v in col["success"] + col.get("handover_failed", [])):
+        raise ConfigError(f"{where}: success and handover_failed must be 0 or 1 per trial")
     if not all(_is_int(v) for v in col["seed"] + col["steps"]):
         raise ConfigError(f"{where}: evaluation seeds and steps must be integers")
+    if protocol == "recovery" and not all(_is_offset(m) for m in col["m"]):
+        raise ConfigError(f"{where}: offsets m must be numbers from 0 to 100")
 
 
 def append(path: str | Path, record: dict[str, Any]) -> None:
@@ -141,8 +179,10 @@ def _cut_torn_tail(path: Path, f) -> None:
         check(json.loads(text[keep:]), "")
         f.write(b"\n")
         return
-    except (ValueError, ConfigError):
+    except (ValueError, RecursionError, ConfigError):
         pass
+    if not _torn(text[keep:].decode("utf-8", "replace")):  # not the start of a record: not ours to cut
+        raise ConfigError(f"{path}: its last line is not a ledger record; give a ledger (or a new file) to --ledger")
     f.truncate(keep)
     f.seek(keep)
 

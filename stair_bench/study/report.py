@@ -263,7 +263,8 @@ def study_report(paths: list[str | Path], out: str | Path, figures: bool = True)
     records = load(paths)
     if not records:
         raise ConfigError("the ledgers hold no record; run cells first (`stair-bench study run`)")
-    out = Path(out)
+    out = Path(out).resolve()
+    check_out(out, paths)
     current = [r for r in records if is_current(r)]
     rows = seedstats.rows_from(current)
     prefix: list[str] = ["# stair-bench study report", "",
@@ -308,6 +309,7 @@ def study_report(paths: list[str | Path], out: str | Path, figures: bool = True)
         write_report(full, recovery, tmp, figures, "in the ledgers (every trial pooled: the secondary view)",
                      tuple(prefix))  # fmt: skip
         (tmp / "study.json").write_text(json.dumps(summary, indent=1, default=float))
+        tmp.chmod(0o777 & ~_umask())  # mkdtemp's 0700 would stay on the published folder
         if out.exists():
             old = out.with_name(f".{out.name}.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -319,6 +321,36 @@ def study_report(paths: list[str | Path], out: str | Path, figures: bool = True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out / "report.md", summary
+
+
+#: what a study report folder holds besides its figures: the only folder `--out` may replace
+REPORT_FILES = ("report.md", "report.json", "rows.json", "study.json")
+
+
+def check_out(out: Path, ledgers: list[str | Path]) -> None:
+    """`--out` must be a new folder or an earlier study report (replaced whole); never a file, a
+    ledger's folder or any other folder, whose contents a report must not delete."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; give a folder for the report")
+    inside = [p for p in ledgers if out == Path(p).resolve().parent or out in Path(p).resolve().parents]
+    if inside:
+        raise ConfigError(f"--out {out} holds the ledger {inside[0]}; give the report a folder of its own")
+    if out.is_dir() and any(out.iterdir()):
+        names = {p.name for p in out.iterdir()}
+        if not {"report.md", "study.json"} <= names or any(
+            n not in REPORT_FILES and not n.endswith(".png") for n in names
+        ):
+            raise ConfigError(
+                f"--out {out} is a folder that is not a study report; give a new folder (or an old report's)"
+            )
+
+
+def _umask() -> int:
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def readme_summary(summary: dict[str, Any]) -> list[str]:
@@ -342,15 +374,8 @@ def readme_summary(summary: dict[str, Any]) -> list[str]:
     return [*lines, "", README_END]
 
 
-def publish(paths: list[str | Path], root: Path | None = None) -> Path:
-    """Rewrite assets/results/ (ledgers, study report, figures) and the README's results block."""
-    from stair_bench.paths import atomic_write
-
-    names = [Path(p).name for p in paths]
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise ConfigError(f"two ledgers are named {twice[0]}; merge them first (`stair-bench study merge A B --out "
-                          "C.jsonl`) and publish the merged one")  # fmt: skip
+def check_publish(paths: list[str | Path], root: Path | None = None) -> tuple[Path, Path, str]:
+    """(README, assets/results, the README's text) where `--publish` may write, or a one-line error."""
     root = root or Path(__file__).resolve().parents[2]
     readme, results = root / "README.md", root / "assets" / "results"
     if not readme.exists() or not results.is_dir():
@@ -359,6 +384,19 @@ def publish(paths: list[str | Path], root: Path | None = None) -> Path:
     if README_BEGIN not in text or README_END not in text:
         raise ConfigError(f"{readme}: no results markers ({README_BEGIN} ... {README_END}); add them where the "
                           "results summary belongs")  # fmt: skip
+    names = [Path(p).name for p in paths]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(f"two ledgers are named {twice[0]}; merge them first (`stair-bench study merge A B --out "
+                          "C.jsonl`) and publish the merged one")  # fmt: skip
+    return readme, results, text
+
+
+def publish(paths: list[str | Path], root: Path | None = None) -> Path:
+    """Rewrite assets/results/ (ledgers, study report, figures) and the README's results block."""
+    from stair_bench.paths import atomic_write
+
+    readme, results, text = check_publish(paths, root)
     ledgers = results / "ledgers"
     ledgers.mkdir(exist_ok=True)
     for p in paths:

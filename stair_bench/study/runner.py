@@ -41,7 +41,9 @@ def plan(study: Study, ledger_path: Path, only: str | None = None) -> tuple[list
         r = done.get(c.id)
         if r is None:
             todo.append(c)
-        elif r.get("spec_hash") != c.spec_hash:
+        elif {k: v for k, v in r["cell"].items() if k != "study"} != {
+            k: v for k, v in c.to_dict().items() if k != "study"
+        }:  # the spec as the record holds it, not a hash it could carry unchanged
             raise ConfigError(
                 f"{ledger_path}: cell {c.id} is there, run to another spec ({r['cell'].get('protocols')}, threads "
                 f"{r['cell'].get('threads')}); give this study its own --ledger, or restore the study file"

@@ -54,8 +54,8 @@ class Protocol:
     def __post_init__(self) -> None:
         if not 1 <= self.trials <= 100_000:
             raise ConfigError(f"trials must be from 1 to 100000, got {self.trials}")
-        if any(not (m >= 0 and m == m and m != float("inf")) for m in self.offsets):
-            raise ConfigError(f"offsets must be finite and >= 0, got {list(self.offsets)}")
+        if any(not 0 <= m <= 100 for m in self.offsets):  # (NaN fails both comparisons)
+            raise ConfigError(f"offsets must be from 0 to 100 capture ranges, got {list(self.offsets)}")
         if len(set(self.offsets)) != len(self.offsets):
             raise ConfigError(f"offsets are given twice: {list(self.offsets)}")
 
@@ -79,8 +79,8 @@ class Row:
     seeds: tuple[int, ...] = ()  # empty: the study's
 
     def __post_init__(self) -> None:
-        if self.steps < 0:
-            raise ConfigError(f"steps must be >= 0 (0: the profile's), got {self.steps}")
+        if not 0 <= self.steps <= 10_000_000:
+            raise ConfigError(f"steps must be from 0 (the profile's) to 10000000, got {self.steps}")
         _check_seeds(self.seeds)
         _check_tasks(self.tasks)
 
@@ -193,6 +193,8 @@ def load_study(path: str | Path) -> Study:
     must exist (a typo fails here, before any cell runs)."""
     path = Path(path)
     where = str(path)
+    if path.exists() and not path.is_dir() and not path.is_file():
+        raise ConfigError(f"{path}: not a regular file (a pipe or a device); give a study file")
     try:
         doc = tomllib.loads(path.read_bytes().decode("utf-8"))
     except FileNotFoundError:
