@@ -266,7 +266,7 @@ def test_publish_rewrites_the_results_folder_and_the_readme_block_only(smoke_run
     publish([out / "ledger.jsonl"], root)
     text = (root / "README.md").read_text()
     assert text.startswith("# title\n\nintro\n\n") and text.endswith("\n\ntail\n") and "old" not in text
-    assert "| smoke-state:bc/fluent | 0% [0%, 0%] | 2 |" in text
+    assert "| smoke-state:bc/fluent | stack_bowls | 0% [0%, 0%] | 2 |" in text
     assert (root / "assets" / "results" / "ledgers" / "ledger.jsonl").exists()
     assert (root / "assets" / "results" / "study" / "report.md").exists()
     (root / "README.md").write_text("no markers")

@@ -357,9 +357,10 @@ def readme_summary(summary: dict[str, Any]) -> list[str]:
     """The README's results block: the rows and the claims, seed level."""
     lines = [README_BEGIN, ""]
     if summary.get("rows"):
-        lines += ["| row | success [95% CI, seeds and trials] | seeds per task |", "|---|---|---|"]
+        lines += ["| row | tasks | success [95% CI, seeds and trials] | seeds per task |", "|---|---|---|---|"]
         for name, s in sorted(summary["rows"].items()):
-            lines.append(f"| {name} | {_pct(s['rate'])} [{_pct(s['lo'])}, {_pct(s['hi'])}] | "
+            tasks = ", ".join(s["per_task"]) if s["tasks"] < 6 else str(s["tasks"])
+            lines.append(f"| {name} | {tasks} | {_pct(s['rate'])} [{_pct(s['lo'])}, {_pct(s['hi'])}] | "
                          f"{'-'.join(map(str, s['seeds']))} |")  # fmt: skip
         lines += ["", *format_seed_claims(summary.get("claims", [])), ""]
     else:
