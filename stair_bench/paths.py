@@ -51,6 +51,11 @@ def _read_umask() -> int:
 _UMASK = _read_umask()
 
 
+def umask() -> int:
+    """This process's umask, as read at import (the mode new files and folders should get)."""
+    return _UMASK
+
+
 def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> None:
     """Call `write(tmp)` and move tmp onto `path`, so readers never see a half-written file.
 

@@ -139,7 +139,6 @@ class DemoDataset(torch.utils.data.Dataset):
             item["clip"] = torch.from_numpy(np.stack(clip))  # (offsets, cams, H, W, 3)
         return item
 
-
     #: what `gather` assembles without reading a frame
     GATHERED = ("qpos", "gripper_width", "actions", "action_mask", "phase", "key_weight", "state", "state_clip")
 

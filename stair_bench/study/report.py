@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from stair_bench.errors import ConfigError
+from stair_bench.paths import umask
 from stair_bench.provenance import BENCHMARK_VERSION
 from stair_bench.study import ledger, seedstats
 
@@ -309,7 +310,7 @@ def study_report(paths: list[str | Path], out: str | Path, figures: bool = True)
         write_report(full, recovery, tmp, figures, "in the ledgers (every trial pooled: the secondary view)",
                      tuple(prefix))  # fmt: skip
         (tmp / "study.json").write_text(json.dumps(summary, indent=1, default=float))
-        tmp.chmod(0o777 & ~_umask())  # mkdtemp's 0700 would stay on the published folder
+        tmp.chmod(0o777 & ~umask())  # mkdtemp's 0700 would stay on the published folder
         if out.exists():
             old = out.with_name(f".{out.name}.old")
             shutil.rmtree(old, ignore_errors=True)
@@ -343,14 +344,6 @@ def check_out(out: Path, ledgers: list[str | Path]) -> None:
             raise ConfigError(
                 f"--out {out} is a folder that is not a study report; give a new folder (or an old report's)"
             )
-
-
-def _umask() -> int:
-    import os
-
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def readme_summary(summary: dict[str, Any]) -> list[str]:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -352,16 +351,16 @@ def measured_logit_sd(counts: list[int], trials: int) -> float:
     return measured_seed_sd(counts, trials) / (p * (1 - p)) if 0 < p < 1 else 0.0
 
 
-def rows_from(records: list[dict[str, Any]], protocol: str = "full",
-              key: Callable[[dict], str] | None = None) -> dict[str, Row]:  # fmt: skip
+def rows_from(records: list[dict[str, Any]]) -> dict[str, Row]:
     """Rows ("profile:row") of the ledger records' full-protocol outcomes (archived ones skipped)."""
     rows: dict[str, Row] = {}
     for r in records:
         if r.get("archived"):
             continue
         c = r["cell"]
-        name = key(r) if key else f"{c['profile']}:{c['row']}"
         group = "+".join(c["tasks"])
-        for task, col in r["outcomes"].get(protocol, {}).items():
-            rows.setdefault(name, Row()).add(task, col["level"], group, int(c["seed"]), col["seed"], col["success"])
+        for task, col in r["outcomes"].get("full", {}).items():
+            rows.setdefault(f"{c['profile']}:{c['row']}", Row()).add(
+                task, col["level"], group, int(c["seed"]), col["seed"], col["success"]
+            )
     return rows
