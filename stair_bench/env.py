@@ -37,6 +37,8 @@ from stair_bench.tasks import Evaluation, Task, get_task
 ObsMode = Literal["rgb", "state", "rgb+state"]
 OBS_MODES = ("rgb", "state", "rgb+state")
 STATE_SLOT = POSE_SLOT  # position (3) + a rotation's first two columns (6)
+#: where a row-major 3x3 matrix (MuJoCo's xmat) keeps its first two columns, in pose_slot's order
+ROT6D = np.array([0, 3, 6, 1, 4, 7])
 NO_DISPLAY = (
     "no display found (DISPLAY is unset): the interactive viewer needs a desktop session. "
     "Use render_mode='rgb_array' or `stair-bench video` to record a clip instead."
@@ -142,6 +144,8 @@ class StairBenchEnv(gym.Env):
         self.task.bind(self.model, self.robot)
         self._act = self.robot.actuator_ids
         self._tcp_sites = np.array([self.robot.tcp_site[s] for s in ARM_SIDES])
+        self._object_ids = np.array(list(self.task.body_id.values()), dtype=int)
+        self._n_slots = len(self.state_layout)
 
         self.action_space = gym.spaces.Box(
             self.robot.ctrl_low.astype(np.float32), self.robot.ctrl_high.astype(np.float32), dtype=np.float32
@@ -198,9 +202,8 @@ class StairBenchEnv(gym.Env):
         # it, so it is skipped: trajectories are bit-identical to a full mj_forward here.
         mujoco.mj_fwdPosition(self.model, self.data)
         mujoco.mj_fwdVelocity(self.model, self.data)
-        warned = [name for i, name in INSTABILITY.items() if self.data.warning[i].number]
-        if warned and self.physics_error is None:
-            self.physics_error = "; ".join(warned)
+        if self.physics_error is None and any(self.data.warning[i].number for i in INSTABILITY):
+            self.physics_error = "; ".join(n for i, n in INSTABILITY.items() if self.data.warning[i].number)
         if self.physics_error is not None:  # a failure, whatever the reset state looks like
             evaluation = Evaluation(False, {"physics_ok": False})
             info = {**self._info(evaluation), "physics_error": self.physics_error}
@@ -245,16 +248,19 @@ class StairBenchEnv(gym.Env):
 
     def privileged_state(self) -> np.ndarray:
         """The `state` observation of the current simulator state (see the module docstring)."""
-        data = self.data
-        slots = [pose_slot(data.site_xmat[s].reshape(3, 3), data.site_xpos[s]) for s in self._tcp_sites]
-        slots += [pose_slot(data.xmat[b].reshape(3, 3), data.xpos[b]) for b in self.task.body_id.values()]
+        data, n_sites = self.data, len(self._tcp_sites)
+        # one gather per kind of pose, not a slot at a time: this runs every control step
+        out = np.zeros((self._n_slots, STATE_SLOT))
+        poses = out[: n_sites + len(self._object_ids) + 1]
+        poses[:n_sites, :3] = data.site_xpos[self._tcp_sites]
+        poses[:n_sites, 3:] = data.site_xmat[self._tcp_sites][:, ROT6D]
+        poses[n_sites:-1, :3] = data.xpos[self._object_ids]
+        poses[n_sites:-1, 3:] = data.xmat[self._object_ids][:, ROT6D]
         target = self.task.target_pose(data)
-        slots.append(pose_slot(target[:3, :3], target[:3, 3]))
+        poses[-1] = pose_slot(target[:3, :3], target[:3, 3])
         if self.task.scalar_names:
-            scalars = np.zeros(STATE_SLOT)
-            scalars[: len(self.task.scalar_names)] = self.task.state_scalars(data)
-            slots.append(scalars)
-        return np.concatenate(slots).astype(np.float32)
+            out[-1, : len(self.task.scalar_names)] = self.task.state_scalars(data)
+        return out.reshape(-1).astype(np.float32)
 
     def observation(self) -> dict[str, np.ndarray]:
         """The observation of the current state, for a state set from outside (a restored

@@ -33,8 +33,9 @@ def frame_pose(rot: np.ndarray, pos) -> np.ndarray:
 
 def z_angle(data: mujoco.MjData, body_a: int, body_b: int) -> float:
     """Angle [rad] between two bodies' z axes (how far a part is off its target's axis)."""
-    a, b = data.xmat[body_a].reshape(3, 3)[:, 2], data.xmat[body_b].reshape(3, 3)[:, 2]
-    return float(np.arccos(np.clip(a @ b, -1, 1)))
+    a, b = data.xmat[body_a], data.xmat[body_b]  # row-major: the z column is entries 2, 5, 8
+    dot = float(a[2] * b[2] + a[5] * b[5] + a[8] * b[8])  # plain floats: the tasks call it every step
+    return math.acos(min(1.0, max(-1.0, dot)))
 
 
 def matrix_quat(rot: np.ndarray) -> np.ndarray:
@@ -60,7 +61,7 @@ def set_free_pose(data: mujoco.MjData, qpos_adr: int, pose: np.ndarray) -> None:
 
 def tilt_angle(rot: np.ndarray, axis: int = 2) -> float:
     """Angle [rad] between a body axis (default z) and world z."""
-    return float(np.arccos(np.clip(rot[2, axis], -1.0, 1.0)))
+    return math.acos(min(1.0, max(-1.0, float(rot[2, axis]))))
 
 
 def tilted_down(heading: float, yaw: float = 0.0, pitch: float = np.deg2rad(-30.0)) -> np.ndarray:

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from stair_bench.policy.action_expert import ActionExpert, FlowMatching
+from stair_bench.policy.attention import Attention
 from stair_bench.policy.encoder import ObservationEncoder
 from stair_bench.policy.query import QFormer
 
@@ -44,6 +45,36 @@ def test_shapes_and_a_finite_loss_that_trains_every_part():
         assert any(g is not None and g.abs().sum() > 0 for g in grads), name
     chunk = fm.sample(expert, context.detach())
     assert chunk.shape == (2, 8, 14)
+
+
+def test_attention_is_torchs_multihead_attention_in_a_batch_first_layout():
+    """Same parameters, initialisation and state dict as nn.MultiheadAttention (checkpoints load
+    either way) and the same outputs bit for bit, for self- and cross-attention, with the
+    keys and values projected inline or ahead of time."""
+    torch.manual_seed(3)
+    ref = torch.nn.MultiheadAttention(32, 4, batch_first=True)
+    torch.manual_seed(3)
+    att = Attention(32, 4)
+    assert ref.state_dict().keys() == att.state_dict().keys()
+    assert all(torch.equal(a, b) for a, b in zip(ref.state_dict().values(), att.state_dict().values(), strict=True))
+    x, ctx = torch.randn(5, 7, 32), torch.randn(5, 11, 32)
+    assert torch.equal(att.attend(x), ref(x, x, x, need_weights=False)[0])
+    cross = ref(x, ctx, ctx, need_weights=False)[0]
+    assert torch.equal(att.attend(x, ctx), cross) and torch.equal(att.attend(x, kv=att.keys_values(ctx)), cross)
+    att.load_state_dict(ref.state_dict())  # and a MultiheadAttention checkpoint loads
+
+
+def test_sampling_with_the_context_projected_once_is_sampling_without():
+    torch.manual_seed(0)
+    expert = ActionExpert(action_dim=14, horizon=8, dim=32, layers=2)
+    for p in expert.parameters():  # the zero-initialised output and gates would hide any difference
+        torch.nn.init.normal_(p, std=0.2)
+    ctx, fm = torch.randn(3, 6, 32), FlowMatching(steps=4)
+    cached = fm.sample(expert, ctx, torch.Generator().manual_seed(1))
+    x = torch.randn(3, 8, 14, generator=torch.Generator().manual_seed(1))
+    for k in range(4):  # the plain Euler loop, projecting the context at every step
+        x = x + 0.25 * expert(x, torch.full((3,), k * 0.25), ctx)
+    assert torch.equal(cached, x) and cached.abs().sum() > 0
 
 
 def test_flow_matching_recovers_a_bimodal_action_distribution():

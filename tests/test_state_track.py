@@ -48,6 +48,30 @@ def test_the_state_is_a_fixed_layout_of_the_scene(task):
     env.close()
 
 
+@pytest.mark.parametrize("task", TASKS)
+def test_the_state_is_built_exactly_as_the_slot_by_slot_definition(task):
+    """The env gathers the state in a few array copies and asks the task for its goal alone
+    (`target_pose`), for speed: the vector is bit-identical to composing `pose_slot` slot by
+    slot with the goal of the whole `insertion`, mid-motion too."""
+    from stair_bench.geometry import pose_slot
+
+    env = StairBenchEnv(task, obs_mode="state")
+    env.reset(seed=21)
+    rng = np.random.default_rng(2)
+    for _ in range(15):
+        obs, *_ = env.step((env.robot.home_ctrl + rng.normal(0, 0.1, 14)).astype(np.float32))
+    d = env.data
+    slots = [pose_slot(d.site_xmat[s].reshape(3, 3), d.site_xpos[s]) for s in env._tcp_sites]
+    slots += [pose_slot(d.xmat[b].reshape(3, 3), d.xpos[b]) for b in env.task.body_id.values()]
+    goal = env.task.insertion(d).goal
+    assert np.array_equal(env.task.target_pose(d), goal)
+    slots.append(pose_slot(goal[:3, :3], goal[:3, 3]))
+    if env.task.scalar_names:
+        slots.append(np.pad(np.array(env.task.state_scalars(d)), (0, STATE_SLOT - len(env.task.scalar_names))))
+    assert np.array_equal(obs["state"], np.concatenate(slots).astype(np.float32))
+    env.close()
+
+
 def test_the_lock_state_follows_its_mechanism():
     env = StairBenchEnv("open_lock", obs_mode="state")
     env.reset(seed=3)

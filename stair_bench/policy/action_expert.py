@@ -17,6 +17,8 @@ import math
 import torch
 from torch import nn
 
+from stair_bench.policy.attention import Attention
+
 
 def time_embedding(s: torch.Tensor, dim: int) -> torch.Tensor:
     """Sinusoidal embedding of flow times s in [0, 1], (B,) -> (B, dim)."""
@@ -30,21 +32,23 @@ class DiTBlock(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
-        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.attn = Attention(dim, heads)
         self.norm_cross = nn.LayerNorm(dim)
-        self.cross = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.cross = Attention(dim, heads)
         self.norm2 = nn.LayerNorm(dim, elementwise_affine=False)
         self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, context: torch.Tensor, kv: torch.Tensor | None = None
+    ) -> torch.Tensor:
         s1, b1, g1, s2, b2, g2 = self.ada(t).unsqueeze(1).chunk(6, dim=-1)
         h = self.norm1(x) * (1 + s1) + b1
-        x = x + g1 * self.attn(h, h, h, need_weights=False)[0]
+        x = x + g1 * self.attn.attend(h)
         h = self.norm_cross(x)
-        x = x + self.cross(h, context, context, need_weights=False)[0]
+        x = x + self.cross.attend(h, context, kv)
         h = self.norm2(x) * (1 + s2) + b2
         return x + g2 * self.mlp(h)
 
@@ -66,12 +70,20 @@ class ActionExpert(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, x: torch.Tensor, s: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, s: torch.Tensor, context: torch.Tensor, kv: list[torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """`kv`: the blocks' projections of `context` (`keys_values`), when a sampler has them."""
         h = self.inp(x) + self.pos[: x.shape[1]]
         t = self.time(time_embedding(s, self.dim))
-        for block in self.blocks:
-            h = block(h, t, context)
+        for i, block in enumerate(self.blocks):
+            h = block(h, t, context, None if kv is None else kv[i])
         return self.out(self.norm(h))
+
+    def keys_values(self, context: torch.Tensor) -> list[torch.Tensor]:
+        """Each block's cross-attention keys and values of `context`: the same at every flow
+        step of a sample, so the sampler projects them once rather than `steps` times."""
+        return [block.cross.keys_values(context) for block in self.blocks]
 
 
 class FlowMatching:
@@ -123,7 +135,8 @@ class FlowMatching:
         else:
             x = torch.randn(b, *shape, generator=generator, device=context.device)
         ds = 1.0 / self.steps
+        kv = model.keys_values(context)
         for k in range(self.steps):
             s = torch.full((b,), k * ds, device=context.device)
-            x = x + ds * model(x, s, context)
+            x = x + ds * model(x, s, context, kv)
         return x

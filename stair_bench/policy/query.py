@@ -10,20 +10,22 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from stair_bench.policy.attention import Attention
+
 
 class QFormerBlock(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
         self.norm_self, self.norm_cross, self.norm_mlp = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
-        self.self_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.self_attn = Attention(dim, heads)
+        self.cross_attn = Attention(dim, heads)
         self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
 
     def forward(self, q: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         h = self.norm_self(q)
-        q = q + self.self_attn(h, h, h, need_weights=False)[0]
+        q = q + self.self_attn.attend(h)
         h = self.norm_cross(q)
-        q = q + self.cross_attn(h, context, context, need_weights=False)[0]
+        q = q + self.cross_attn.attend(h, context)
         return q + self.mlp(self.norm_mlp(q))
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
 from collections.abc import Iterator
 from typing import ClassVar, Literal
 
@@ -165,7 +166,8 @@ class Task(abc.ABC):
 
     def speed(self, data: mujoco.MjData, name: str) -> float:
         """Linear speed [m/s] of a task object."""
-        return float(np.linalg.norm(self.velocity(data, name)))
+        v = self.velocity(data, name)
+        return math.sqrt(float(v @ v))  # np.linalg.norm's own sum, without its overhead: every step asks
 
     def insertion(self, data: mujoco.MjData) -> Insertion:
         """The decisive motion from this state's object poses (see `Insertion`). Every paper

@@ -61,8 +61,7 @@ INSERT_DEPTH = 0.008  # coin's lowest point below the lid top when the arm lets 
 def _coin_rotation(normal: np.ndarray) -> np.ndarray:
     """Coin frame for a coin standing upright with face normal `normal`: z = normal, x = up."""
     z = normal / np.linalg.norm(normal)
-    x = np.array([0.0, 0.0, 1.0])
-    return np.column_stack([x, np.cross(z, x), z])
+    return np.array([[0.0, z[1], z[0]], [0.0, -z[0], z[1]], [1.0, 0.0, z[2]]])  # columns x, z cross x, z
 
 
 @register
@@ -197,11 +196,18 @@ class CoinIntoSafe(Task):
         return np.array([x, y, z - COIN_R, self._plane_angle(data)])
 
     # --- decisive motion and constructed states ---------------------------------------------
-    def insertion(self, data: mujoco.MjData) -> Insertion:
+    def target_pose(self, data: mujoco.MjData) -> np.ndarray:
+        """The insertion goal alone (what the state observation carries every step), without
+        building the whole `insertion`."""
         slot = self._slot_frame(data)
         goal = np.eye(4)
         goal[:3, :3] = _coin_rotation(slot[:3, 0])
         goal[:3, 3] = slot[:3, 3] + slot[:3, 2] * (COIN_R - INSERT_DEPTH)
+        return goal
+
+    def insertion(self, data: mujoco.MjData) -> Insertion:
+        slot = self._slot_frame(data)
+        goal = self.target_pose(data)
         tcp = np.eye(4)
         # Straight down (pitch 0); the fingers close along the coin's normal.
         normal = slot[:3, 0]

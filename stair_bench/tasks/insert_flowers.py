@@ -174,9 +174,14 @@ class InsertFlowers(Task):
         return np.array([*self._bottom_error(data), self._tilt(data)])
 
     # --- decisive motion and constructed states ---------------------------------------------
+    def target_pose(self, data: mujoco.MjData) -> np.ndarray:
+        """The insertion goal alone (what the state observation carries every step), without
+        building the whole `insertion`."""
+        return pose_matrix(self._neck_top(data) - np.array([0, 0, GOAL_DEPTH]), [1, 0, 0, 0])
+
     def insertion(self, data: mujoco.MjData) -> Insertion:
         top = self._neck_top(data)
-        goal = pose_matrix(top - np.array([0, 0, GOAL_DEPTH]), [1, 0, 0, 0])
+        goal = self.target_pose(data)
         tcp = np.eye(4)
         tcp[:3, :3] = tilted_down(heading_from_base("right", top[:2]))
         tcp[:3, 3] = goal[:3, 3] + np.array([0, 0, GRASP_ON_STEM])

@@ -178,11 +178,16 @@ class InsertPenCap(Task):
         tcp[:3, 3] = MEET + np.array([0, 0, PEN_GRASP])
         return Grip("left", "pen", np.linalg.inv(pen) @ tcp, width=2 * PEN_R)
 
+    def target_pose(self, data: mujoco.MjData) -> np.ndarray:
+        """The insertion goal alone (what the state observation carries every step), without
+        building the whole `insertion`."""
+        goal = body_pose(data, self._pen)
+        goal[:3, 3] = goal[:3, 3] + goal[:3, 2] * (PEN_LEN - GOAL_OVERLAP)
+        return goal
+
     def insertion(self, data: mujoco.MjData) -> Insertion:
-        pen = body_pose(data, self._pen)
-        axis = pen[:3, 2]
-        goal = pen.copy()
-        goal[:3, 3] = pen[:3, 3] + axis * (PEN_LEN - GOAL_OVERLAP)
+        goal = self.target_pose(data)
+        axis = goal[:3, 2]
         tcp = np.eye(4)
         tcp[:3, :3] = tilted_down(heading_from_base("right", goal[:2, 3]))
         tcp[:3, 3] = goal[:3, 3] + axis * CAP_GRASP

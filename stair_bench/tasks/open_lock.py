@@ -363,10 +363,16 @@ class OpenLock(Task):
         tcp[:3, 3] = pos
         return Grip("left", "lock", np.linalg.inv(lock) @ tcp, width=2 * BODY_HALF[1])
 
+    def target_pose(self, data: mujoco.MjData) -> np.ndarray:
+        """The insertion goal alone (what the state observation carries every step), without
+        building the whole `insertion`."""
+        goal = self._keyhole(data)
+        goal[:3, 3] += goal[:3, 2] * 0.0002  # the bow's bottom on the keyhole plate
+        return goal
+
     def insertion(self, data: mujoco.MjData) -> Insertion:
         hole = self._keyhole(data)
-        goal = hole.copy()
-        goal[:3, 3] += hole[:3, 2] * 0.0002  # the bow's bottom on the keyhole plate
+        goal = self.target_pose(data)
         tcp = np.eye(4)
         # Straight down; the fingers close on the bow's faces (the key's x axis).
         across = hole[:3, 0]

@@ -159,10 +159,14 @@ class StackBowls(Task):
         return np.array([*self._offset(data), self._relative_tilt(data)])
 
     # --- decisive motion and constructed states ---------------------------------------------
+    def target_pose(self, data: mujoco.MjData) -> np.ndarray:
+        """The insertion goal alone (what the state observation carries every step), without
+        building the whole `insertion`."""
+        return pose_matrix(self._goal_pos(data), [1, 0, 0, 0])
+
     def insertion(self, data: mujoco.MjData) -> Insertion:
-        goal_xy = self._goal_pos(data)[:2]
-        grip = _rim_grip(SMALL, goal_xy)
-        goal = pose_matrix(self._goal_pos(data), [1, 0, 0, 0])
+        goal = self.target_pose(data)
+        grip = _rim_grip(SMALL, goal[:2, 3])
         clearance = LARGE["floor_r"] - SMALL["floor_r"] - SMALL["wall"]
         return Insertion(
             grip=grip,

@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-from stair_bench.geometry import body_pose, pose_matrix, tilted_down, yaw_matrix, yaw_quat
+from stair_bench.geometry import body_pose, pose_matrix, tilted_down, yaw_matrix, yaw_quat, z_angle
 from stair_bench.tasks import plan
 from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
 from stair_bench.tasks.objects import HOLLOW_PLASTIC, PLASTIC, Part
@@ -164,7 +164,7 @@ class StackLego(Task):
         rot_b = data.xmat[self._brick].reshape(3, 3)
         d = seat[:3, :3].T @ (data.xpos[self._brick] - seat[:3, 3])
         yaw = _quarter_error(_yaw_of(seat[:3, :3].T @ rot_b), 0.0)
-        tilt = float(np.arccos(np.clip(seat[:3, 2] @ rot_b[:, 2], -1, 1)))
+        tilt = z_angle(data, self._base, self._brick)  # the seat turns with the base
         return np.array([*d, yaw, tilt])
 
     def _flush(self, data: mujoco.MjData) -> bool:
@@ -199,8 +199,13 @@ class StackLego(Task):
         return np.array([dx, dy, dz, max(yaw, tilt)])
 
     # --- decisive motion and constructed states ---------------------------------------------
+    def target_pose(self, data: mujoco.MjData) -> np.ndarray:
+        """The insertion goal alone (what the state observation carries every step), without
+        building the whole `insertion`."""
+        return self._seat(data)
+
     def insertion(self, data: mujoco.MjData) -> Insertion:
-        goal = self._seat(data)
+        goal = self.target_pose(data)
         return Insertion(
             grip=_face_grip(goal),
             goal=goal,
