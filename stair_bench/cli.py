@@ -289,6 +289,17 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
         task = "stack_bowls" if args.task == "lift_block" else args.task
         results = bench_generation(task=task, image_size=args.image_size, episodes=args.episodes, workers=args.workers)
+    elif args.policies and args.against:
+        from stair_bench.speed import format_side_by_side, side_by_side
+
+        task = "coin_into_safe" if args.task == "lift_block" else args.task
+        if args.repeats < 1 or args.batch < 1:
+            raise ConfigError(f"--repeats and --batch must be at least 1, got {args.repeats} and {args.batch}")
+        results = side_by_side(
+            args.against, tuple(args.policies.split(",")), args.profile, task, args.repeats, batch=args.batch
+        )
+        print(json.dumps(results, indent=2) if args.json else format_side_by_side(results))
+        return
     elif args.policies:
         from stair_bench.bench import bench_policies
 
@@ -516,6 +527,14 @@ def build_parser() -> argparse.ArgumentParser:
         "at --image-size (give 64 for the cpu profile's), over --seeds",
     )
     p.add_argument("--seeds", type=int, default=20, help="with --cameras: seeds per task")
+    p.add_argument(
+        "--against",
+        metavar="TREE",
+        help="with --policies: also measure another checkout of this project (e.g. a `git worktree` of an "
+        "older commit), alternating, and print both with their ratio",
+    )
+    p.add_argument("--repeats", type=int, default=3, help="with --against: measurements per side (the median)")
+    p.add_argument("--batch", type=int, default=8, help="with --against: envs this tree's rollouts step together")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
     return parser

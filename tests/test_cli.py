@@ -90,6 +90,25 @@ def test_bench_policies_measures_training_inference_and_rollout(capsys):
     assert main(["bench", "--policies", "nope", "--profile", "smoke"]) == 2
 
 
+def test_bench_against_another_tree_measures_both_in_alternation(tmp_path, capsys):
+    """The side-by-side speed table: each tree measured in its own process, with its own code
+    (a tree that imports another copy is refused), training phases and rollout parts apart."""
+    from pathlib import Path
+
+    from stair_bench.speed import measure
+
+    tree = Path(__file__).resolve().parent.parent
+    figs = measure(tree, {"policy": "baseline", "profile": "smoke-state", "task": "stack_bowls", "threads": 1,
+                          "batch": 2, "trials": 2, "train_steps": 2, "rollout_steps": 4})  # fmt: skip
+    assert Path(figs.pop("code")).resolve().parent.parent == tree and figs["rollout_batch"] == 2
+    parts = [figs[f"train_{p}_ms_per_step"] for p in ("data", "forward", "backward", "optimizer")]
+    assert all(p > 0 for p in parts)
+    assert figs["train_samples_per_s"] == pytest.approx(2 * 8 / (sum(parts) * 2 / 1000))  # 2 steps of 8 samples
+    assert figs["rollout_env_steps_per_s"] > 0 and figs["rollout_env_step_ms"] > 0
+    assert main(["bench", "--policies", "baseline", "--against", str(tmp_path)]) == 2
+    assert "not a checkout of this project" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_offline_without_menagerie_root_is_one_line(tmp_path):
     """No MENAGERIE_ROOT and no internet: the download fails and the message says what to do."""

@@ -24,7 +24,7 @@ LAYERS = [
     ("video",),
     ("policy",),
     ("harness",),
-    ("bench", "footprint"),
+    ("bench", "footprint", "speed"),
     ("study",),  # the study runner plans from bench figures
     ("cli", "__init__"),
 ]
