@@ -43,7 +43,7 @@ def test_the_shipped_studies_plan_their_cells():
     cells = paper.cells()
     # nine rows x six tasks (one policy per task on the state track) x three training seeds
     assert len(cells) == 9 * 6 * 3 and len({c.id for c in cells}) == len(cells)
-    assert {c.seed for c in cells} == {0, 1, 2} and all(c.threads == 1 for c in cells)
+    assert {c.seed for c in cells} == {0, 1, 2} and all(c.threads == 1 and c.batch == 8 for c in cells)
     assert cells[0].seed == 0 and cells[-1].seed == 2  # every row's first seed comes first
     recovery = {c.row for c in cells if dict(c.protocols).get("recovery")}
     assert recovery == {"baseline/fluent", "baseline/deliberate", "stair/fluent", "stair/deliberate",
