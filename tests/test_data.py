@@ -339,3 +339,28 @@ def test_batches_without_frames_are_gathered_value_for_value_as_items_stack(stat
         assert fast[k].dtype == slow.dtype and torch.equal(fast[k], slow), k
     drawn = Batches(sets, ResampleConfig(), 64, 0, keys, [0, 3]).next()
     assert set(drawn) >= set(keys) and drawn["task"].tolist().count(3) > 0  # both datasets drawn
+
+
+def test_a_dart_file_trains_on_its_labels_or_on_what_it_executed(tmp_path):
+    """One deliberate_dart file, two data conditions: `deliberate_dart` learns its labels,
+    `deliberate_dart_executed` what was sent to the env; a run's record names which, and the
+    two are different data (digests). A file without executed actions is refused in one line."""
+    from stair_bench.errors import ConfigError
+    from stair_bench.harness.data import DATA_CONDITIONS, action_key, data_style, describe_files
+
+    assert {"deliberate_dart", "deliberate_dart_executed"} <= set(DATA_CONDITIONS)
+    assert data_style("deliberate_dart_executed") == "deliberate_dart" and action_key("fluent") == "actions"
+    offset = next(s for s in range(40) if np.random.default_rng([s, 7]).random() < 0.5)  # deliberate's offset draw
+    path = generate("stack_lego", "deliberate_dart", 1, seed=offset, out=tmp_path, images=False, progress=False)
+    labels = DemoDataset(path, horizon=4, cameras=[])
+    executed = DemoDataset(path, horizon=4, cameras=[], action_key="executed_actions")
+    with DemoFile(path) as f:
+        d = f.demo(0, images=False)
+    assert np.array_equal(labels.demos[0]["actions"], d["actions"])
+    assert np.array_equal(executed.demos[0]["actions"], d["executed_actions"])
+    assert not np.array_equal(d["actions"], d["executed_actions"])
+    (a,), (b,) = describe_files([path], 1), describe_files([path], 1, "executed_actions")
+    assert "actions" not in a and b["actions"] == "executed_actions" and a["digest"] != b["digest"]
+    plain = generate("stack_lego", "deliberate", 1, seed=offset, out=tmp_path, images=False, progress=False)
+    with pytest.raises(ConfigError, match="records no 'executed_actions'"):
+        DemoDataset(plain, horizon=4, cameras=[], action_key="executed_actions")

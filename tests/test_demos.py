@@ -160,6 +160,39 @@ def test_the_ablation_styles_each_drop_one_part_of_deliberate():
         assert d.frames["phase"].sum() > 2 * fluent.frames["phase"].sum()
 
 
+def test_deliberate_dart_executes_deliberate_and_labels_toward_the_plan():
+    """deliberate_dart sends the deliberate style's actions bit for bit and keeps them as
+    `executed_actions`; its `actions` (the labels) differ only where an offset carry took the
+    arm off its plan: one stretch, as smooth as what was executed, back to the executed action
+    once the motion rejoins the plan, and much nearer the target's line than the arm was."""
+    from stair_bench.demos.ik import DualArmIK
+    from stair_bench.robot import arm_joints
+
+    seed = _offset_seeds(40).index(True, 3)
+    plain, dart = demo("stack_lego", "deliberate", seed), demo("stack_lego", "deliberate_dart", seed)
+    executed, labels = dart.frames["executed_actions"], dart.frames["actions"]
+    assert dart.offset and dart.success and np.array_equal(executed, plain.frames["actions"])
+    assert "executed_actions" not in plain.frames
+    off = np.flatnonzero(np.abs(labels - executed).max(axis=1) > 0)
+    assert len(off) > 30 and len(off) == off[-1] - off[0] + 1 and off[-1] < len(labels) - 30
+    assert np.abs(np.diff(labels, axis=0)).max() <= 1.05 * np.abs(np.diff(executed, axis=0)).max()
+    ik = DualArmIK()
+
+    def tcp(action):
+        ik.set_joints(arm_joints(action))
+        return ik.tcp_pose("right")[0]
+
+    line = tcp(executed[-1])[:2]  # the brick went straight down onto its seat: the target's line
+    lat_label = np.array([np.linalg.norm(tcp(labels[t])[:2] - line) for t in off])
+    lat_exec = np.array([np.linalg.norm(tcp(executed[t])[:2] - line) for t in off])
+    near = (lat_exec > 0.003) & (lat_exec < 0.03)  # carried off the line, close to the target
+    assert near.sum() > 20
+    assert np.mean(lat_label[near] < lat_exec[near]) > 0.75
+    assert np.median(lat_label[near]) < 0.5 * np.median(lat_exec[near])
+    straight = demo("stack_lego", "deliberate_dart", _offset_seeds(40).index(False))
+    assert np.array_equal(straight.frames["actions"], straight.frames["executed_actions"])
+
+
 def test_unknown_style_is_a_clear_error():
     from stair_bench.errors import UnknownNameError
 

@@ -41,6 +41,7 @@ class DemoDataset(torch.utils.data.Dataset):
         in_memory: bool = False,
         episodes: int | None = None,
         state_slots: int | None = None,
+        action_key: str = "actions",
     ) -> None:
         """`cameras`: the image streams items carry (None: all the file has; []: none, the
         state track); `episodes`: the first so many demos of each file (None: all);
@@ -69,7 +70,10 @@ class DemoDataset(torch.utils.data.Dataset):
                     raise ConfigError(f"{path} has cameras {cams}, the first file {self.cameras}")
                 for di in range(len(f) if episodes is None else min(episodes, len(f))):
                     d = f.demo(di, images=False)
-                    keep = {k: d[k] for k in ("actions", "phase", "key_moment", "obs/qpos", "obs/gripper_width")}
+                    if action_key not in d:
+                        raise ConfigError(f"{path}: {f.names[di]} records no {action_key!r}; it has {sorted(d)}")
+                    keep = {k: d[k] for k in ("phase", "key_moment", "obs/qpos", "obs/gripper_width")}
+                    keep["actions"] = d[action_key]  # the labels a DART file trains on, or what it executed
                     if state_slots is not None:  # the state track: the privileged state, one width
                         if "obs/state" not in d:
                             raise ConfigError(f"{path}: no privileged state (an older file): regenerate it")

@@ -44,7 +44,9 @@ class Demo:
     seed: int
     success: bool
     offset: bool  # a deliberate episode whose carry ended off target
-    frames: dict[str, np.ndarray]  # obs/<key>, actions, phase, key_conditions, key_moment, pose_error, states
+    #: obs/<key>, actions, phase, key_conditions, key_moment, pose_error, states; with a DART style,
+    #: actions are its labels and executed_actions what was sent to the env
+    frames: dict[str, np.ndarray]
     key_names: tuple[str, ...]
     final_state: np.ndarray
     attempt: int = 0  # retries before this seed (set by the generator)
@@ -82,6 +84,7 @@ class _Recorder:
         self.model, self.data, self.task = env.model, env.data, env.task
         self.rows: dict[str, list] = {}
         self.actions: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []  # the corrective controller's, where it differs (deliberate_dart)
         self.success = False
         self._state = np.empty(mujoco.mj_stateSize(self.model, STATE_SPEC))
 
@@ -95,9 +98,10 @@ class _Recorder:
         rows.setdefault("key_conditions", []).append(list(self.task.key_conditions(data).values()))
         rows.setdefault("pose_error", []).append(self.task.pose_error(data))
 
-    def step(self, action: np.ndarray, result) -> None:
+    def step(self, action: np.ndarray, result, label: np.ndarray | None = None) -> None:
         obs, _, terminated, _, info = result
         self.actions.append(action.copy())
+        self.labels.append(action.copy() if label is None else label.copy())
         if terminated:
             self.success = bool(info["is_success"])
             raise _EpisodeOver
@@ -114,6 +118,7 @@ def execute(servo: TcpServo, seg: Segment) -> None:
         elif side in seg.targets:
             servo.untrack(side)
     servo.set_gripper(seg.gripper)
+    servo.nominal_targets = seg.nominal
     if seg.targets:
         steps = math.ceil(travel(servo.commanded, seg.targets) / seg.speed * HZ)
         if steps:
@@ -141,7 +146,7 @@ def record(
     rec = _Recorder(env, max_demo_steps(env))
     rec.frame(obs)
     servo = TcpServo(env, ik=_shared_ik())
-    servo.on_step = rec.step
+    servo.on_step = lambda action, result: rec.step(action, result, servo.label)
     episode = style.episode(np.random.default_rng([seed, 7]), env.data)
     try:
         for seg in env.task.plan(env.data):
@@ -155,6 +160,9 @@ def record(
     n = len(rec.actions)  # a plan that ran out records one frame more than it has actions
     frames = {key: np.asarray(values[:n]) for key, values in rec.rows.items()}
     frames["actions"] = np.asarray(rec.actions, dtype=np.float32)
+    if style.dart:  # train on the labels by default; what was executed stays beside them
+        frames["executed_actions"] = frames["actions"]
+        frames["actions"] = np.asarray(rec.labels, dtype=np.float32)
     frames["phase"] = frames["phase"].astype(np.uint8)
     keys = frames["key_conditions"].astype(np.uint8)
     frames["key_conditions"] = keys

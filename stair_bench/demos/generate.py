@@ -79,6 +79,12 @@ def output_path(out: str | Path, task: str, style: str) -> Path:
     return Path(out) / task / f"{style}.h5"
 
 
+def style_config(style) -> dict:
+    """A style's parameters as its files record them: a field added later appears only where it
+    is set, so the files of the styles that came before it keep the header they had."""
+    return {k: v for k, v in dataclasses.asdict(style).items() if not (k == "dart" and not v)}
+
+
 def generator_header(
     task: str,
     style: str,
@@ -100,7 +106,7 @@ def generator_header(
             "image_size": image_size,
             "max_attempts": MAX_ATTEMPTS,
             "seed_stride": SEED_STRIDE,
-            "style": dataclasses.asdict(get_style(style)),
+            "style": style_config(get_style(style)),
             "demonstrator": DEMONSTRATOR_VERSION,
         },
     }

@@ -31,6 +31,14 @@ def _slerp_rot(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
     return m.reshape(3, 3)
 
 
+REJOINED = (1e-3, np.deg2rad(1.0))  # (m, rad): an executed pose this close to the plan's is on it
+
+
+def _close(a: np.ndarray, b: np.ndarray) -> bool:
+    angle = Rotation.from_matrix(a[:3, :3] @ b[:3, :3].T).magnitude()
+    return bool(np.linalg.norm(a[:3, 3] - b[:3, 3]) < REJOINED[0] and angle < REJOINED[1])
+
+
 class TcpServo:
     """Commands an env (a StairBenchEnv, unwrapped) through TCP poses.
 
@@ -64,6 +72,14 @@ class TcpServo:
         self._joints = self.ik.joints.copy()
         #: Called as on_step(action, env.step's result) after every control step (recording).
         self.on_step = None
+        #: Where the nominal plan's current move goes (side -> (4, 4) TCP pose), for the arms
+        #: whose executed move deviates from it on purpose (`execute` sets it from
+        #: `Segment.nominal`); `label` is then the corrective controller's command of each step.
+        self.nominal_targets: dict[str, np.ndarray] | None = None
+        self.label: np.ndarray | None = None  # None: the executed action is the label
+        self._nominal: dict[str, np.ndarray] = {}  # side -> the nominal plan's commanded TCP pose
+        self._label_ik: DualArmIK | None = None
+        self._label_joints: np.ndarray | None = None
 
     def _ik_tcp(self, side: str) -> np.ndarray:
         """(4, 4) TCP pose of the IK's current configuration."""
@@ -149,11 +165,13 @@ class TcpServo:
         """Move the TCPs of `targets` to their (4, 4) poses over `steps` control steps (the
         other arm holds its commanded pose): at constant speed, or easing in and out."""
         start = {side: self.commanded[side].copy() for side in targets}
+        nominal = self._nominal_moves(targets)
         self.set_gripper(gripper or {})
         for k in range(1, steps + 1):
             s = k / steps
             if smooth:
                 s = s * s * (3 - 2 * s)
+            previous = self._joints.copy()
             fast = set()
             for side, goal in targets.items():
                 pose = np.eye(4)
@@ -171,12 +189,63 @@ class TcpServo:
             led = joints + self.lead * (joints - self._joints) * CONTROL_HZ
             self._joints = joints.copy()
             self.action = with_arm_joints(self.action, led)
+            self.label = self._label_step(nominal, s, correct, previous) if nominal else None
             action = self.action.astype(np.float32)
             result = self.env.step(action)
             if self.on_step is not None:
                 self.on_step(action, result)
             if callback is not None:
                 callback(self.env.unwrapped.data)
+
+    def _nominal_moves(self, targets: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Side -> (start, goal) of the nominal plan's move, for the arms that deviate from it:
+        those the segment names, and those still off the pose where their plan stopped (held
+        there until the executed motion rejoins it, `_label_step`)."""
+        wanted = self.nominal_targets or {}
+        moves = {}
+        for side in ARM_SIDES:
+            if side in wanted:
+                begin = self._nominal.get(side, self.commanded[side]).copy()
+                moves[side] = (begin, wanted[side])
+            elif side in self._nominal:
+                moves[side] = (self._nominal[side], self._nominal[side])
+        if not moves:
+            self._label_joints = None
+        return moves
+
+    def _label_step(
+        self, moves: dict[str, tuple[np.ndarray, np.ndarray]], s: float, correct: bool, previous: np.ndarray
+    ) -> np.ndarray:
+        """The corrective controller's joint command at this step: the IK solution, from the
+        executed configuration, of the nominal plan's TCP pose at the same point of its move
+        (other arms as executed), with the executed servo-lag correction and velocity lead. It
+        points from the state the episode is in back to the plan, never away from it."""
+        if self._label_ik is None:
+            self._label_ik = DualArmIK()
+        ik = self._label_ik
+        ik.set_joints(self._joints)
+        for side in ARM_SIDES:
+            if side in moves:
+                begin, goal = moves[side]
+                pose = np.eye(4)
+                pose[:3, 3] = (1 - s) * begin[:3, 3] + s * goal[:3, 3]
+                pose[:3, :3] = _slerp_rot(begin[:3, :3], goal[:3, :3], s)
+                self._nominal[side] = pose
+            else:
+                pose = self.commanded[side]
+            if correct:
+                dp, dr = self.correction[side]
+                ik.set_target(side, pose[:3, 3] + dp, Rotation.from_rotvec(dr).as_matrix() @ pose[:3, :3])
+            else:
+                ik.set_target(side, pose[:3, 3], pose[:3, :3])
+        for _ in range(10):
+            joints = ik.step()
+        for side in [s for s in moves if s not in (self.nominal_targets or {})]:
+            if _close(self.commanded[side], self._nominal[side]):  # back on the plan: labels are executed again
+                del moves[side], self._nominal[side]
+        last = previous if self._label_joints is None else self._label_joints
+        self._label_joints = joints.copy()
+        return with_arm_joints(self.action, joints + self.lead * (joints - last) * CONTROL_HZ).astype(np.float32)
 
     def hold(self, steps: int, gripper: dict[str, float] | None = None, callback=None, correct: bool = True) -> None:
         """Keep the commanded pose for `steps` control steps (optionally changing the grippers)."""

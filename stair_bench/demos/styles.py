@@ -53,6 +53,9 @@ class Style:
     offset_m: tuple[float, float] = (0.0, 0.0)  # [m] 1-2 capture ranges, kept within these bounds
     offset_deg: tuple[float, float] = (0.0, 0.0)  # and of its angle [deg]
     release_pause: float = RELEASE_PAUSE
+    #: label each frame with the corrective controller's command toward the nominal plan, and
+    #: keep the executed action beside it (DART: noise in what is executed, clean labels)
+    dart: bool = False
 
     def episode(self, rng: np.random.Generator, data: mujoco.MjData | None = None) -> StyledEpisode:
         """The style's choices for one episode (offset or not), drawn from `rng`; `data` is
@@ -83,7 +86,13 @@ DELIBERATE_NO_OFFSET = dataclasses.replace(DELIBERATE, name="deliberate_no_offse
 DELIBERATE_NO_PAUSE = dataclasses.replace(
     DELIBERATE, name="deliberate_no_pause", look_pause=0.0, step_pause=0.0, release_pause=FLUENT.release_pause
 )
-STYLES: dict[str, Style] = {s.name: s for s in (FLUENT, DELIBERATE, DELIBERATE_NO_OFFSET, DELIBERATE_NO_PAUSE)}
+#: the deliberate style's executed motion (carries, pauses, corrections) with labels that never
+#: move away from the plan: where a frame was carried off target, its label is what a corrective
+#: controller commands from there toward the nominal plan (Laskey et al. 2017, DART)
+DELIBERATE_DART = dataclasses.replace(DELIBERATE, name="deliberate_dart", dart=True)
+STYLES: dict[str, Style] = {
+    s.name: s for s in (FLUENT, DELIBERATE, DELIBERATE_NO_OFFSET, DELIBERATE_NO_PAUSE, DELIBERATE_DART)
+}
 
 
 def get_style(name: str) -> Style:
@@ -141,8 +150,9 @@ class StyledEpisode:
         off[:3, :3] = Rotation.from_rotvec(angle * np.asarray(axis)).as_matrix() @ target[:3, :3]
         # a pause for the arm to settle where it went: the alignment starts from where it stops
         return dataclasses.replace(
-            seg, name="carry (off target)", targets={side: off}, pause=max(seg.pause, st.step_pause)
-        )
+            seg, name="carry (off target)", targets={side: off}, pause=max(seg.pause, st.step_pause),
+            nominal={side: target} if st.dart else None,
+        )  # fmt: skip
 
     def _arrived(self, seg: Segment, target: np.ndarray) -> np.ndarray:
         """The TCP pose on the approach line through where the carry actually left the held
@@ -167,6 +177,10 @@ class StyledEpisode:
         back = -ins.approach
         off = self._carried_off and not self._recovered
         line = self._arrived(seg, target) if off else target
+
+        def nominal(pose: np.ndarray) -> dict[str, np.ndarray] | None:  # the same move on the target's line
+            return {side: pose} if off and st.dart else None
+
         if st.hover:
             yield dataclasses.replace(
                 seg,
@@ -174,6 +188,7 @@ class StyledEpisode:
                 targets={side: shifted(line, st.hover * back)},
                 speed=TRANSPORT_SPEED / 2,
                 pause=st.look_pause,
+                nominal=nominal(shifted(target, st.hover * back)),
             )
             if st.steps_in > 1:  # a stop halfway down
                 yield dataclasses.replace(
@@ -182,12 +197,14 @@ class StyledEpisode:
                     targets={side: shifted(line, st.hover / 2 * back)},
                     speed=st.approach_speed,
                     pause=st.step_pause / 2,
+                    nominal=nominal(shifted(target, st.hover / 2 * back)),
                 )
         if off:
             self._recovered = True
             yield dataclasses.replace(
-                seg, name="approach offset", targets={side: line}, speed=st.approach_speed, pause=st.look_pause
-            )
+                seg, name="approach offset", targets={side: line}, speed=st.approach_speed, pause=st.look_pause,
+                nominal=nominal(target),
+            )  # fmt: skip
             yield dataclasses.replace(
                 seg,
                 name="recover",

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from stair_bench.errors import ConfigError
+from stair_bench.harness.data import data_style
 from stair_bench.harness.run import RunSpec
 
 
@@ -37,21 +38,21 @@ def _files(spec: RunSpec, data_dir: str | Path | None, demos: str | Path | None)
     out = {}
     for task in spec.tasks:
         if demos is not None:
-            path = output_path(demos, task, spec.data)
+            path = output_path(demos, task, data_style(spec.data))
             hint = (
-                f"write them with `stair-bench generate --task {task} --style {spec.data} --seed 500 "
+                f"write them with `stair-bench generate --task {task} --style {data_style(spec.data)} --seed 500 "
                 f"--image-size {obs['image_size']}{cams} --out {demos}`"
             )
         else:
             path = recorded.get(task)
             if (path is None or not path.exists()) and data_dir is not None:
-                path = output_path(Path(data_dir) / spec.profile.data_name, task, spec.data)
+                path = output_path(Path(data_dir) / spec.profile.data_name, task, data_style(spec.data))
             hint = "pass --data-dir (the `train --data-dir`)"
         if path is None or not path.exists():
             raise ConfigError(f"no {spec.data} demos of {task} at {path or '(not recorded)'}: {hint}")
         with DemoFile(path) as f:  # what the run needs of them (any seed: held-out demos differ there)
             seed = int(recorded_header(f.file, ("config",))["config"]["seed"])
-            want = generator_header(task, spec.data, seed, True, obs["image_size"], tuple(obs["cameras"]))
+            want = generator_header(task, data_style(spec.data), seed, True, obs["image_size"], tuple(obs["cameras"]))
             check_header(f.file, path, want, f"regenerate them: {hint}")
         out[task] = path
     return out

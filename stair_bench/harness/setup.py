@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from stair_bench.data.dataset import DemoDataset
-from stair_bench.harness.data import Batches, fits_in_memory, training_chunks
+from stair_bench.harness.data import Batches, action_key, fits_in_memory, training_chunks
 from stair_bench.harness.run import RunSpec
 from stair_bench.policy.base import Policy
 
@@ -66,4 +66,5 @@ def dataset(
         in_memory=in_memory,
         episodes=spec.profile.episodes if episodes == -1 else episodes,
         state_slots=model.cfg.state_slots if _needs_state(spec, model) else None,
+        action_key=action_key(spec.data),
     )

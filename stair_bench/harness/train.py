@@ -23,7 +23,7 @@ from stair_bench.errors import ConfigError
 from stair_bench.harness import setup
 from stair_bench.harness.checkpoint import pick_device, read_checkpoint, restore_model, save_checkpoint
 from stair_bench.harness.config import get_profile
-from stair_bench.harness.data import DATA_CONDITIONS, describe_files, ensure_data
+from stair_bench.harness.data import DATA_CONDITIONS, action_key, describe_files, ensure_data
 from stair_bench.harness.run import RunSpec, task_index, write_config
 from stair_bench.locks import exclusive
 from stair_bench.policy.registry import load_preset
@@ -70,8 +70,8 @@ def train(
     if not 0 <= seed < 2**32:
         raise ConfigError(f"--seed must be in [0, 2^32), got {seed}")
     files = ensure_data(names, data, prof, Path(data_dir) / prof.data_name, progress)
-    spec = RunSpec(preset, data, tuple(names), prof, task_index(), seed, tuple(describe_files(files, prof.episodes)),
-                   threads=check_threads(threads))  # fmt: skip
+    described = tuple(describe_files(files, prof.episodes, action_key(data)))
+    spec = RunSpec(preset, data, tuple(names), prof, task_index(), seed, described, threads=check_threads(threads))
     with torch_threads(threads):
         s = setup.build(spec, files, dev)
         model, batches = s.model, s.batches

@@ -21,12 +21,13 @@ LEDGER_FORMAT = 1
 def data_needs(cells: list[Cell]) -> list[tuple[str, str, str]]:
     """(task, data condition, profile) of every demo file the cells train on, each once."""
     from stair_bench.harness.config import get_profile
+    from stair_bench.harness.data import data_style
 
     seen: dict[tuple[str, str, str], None] = {}
     for c in cells:
         name = get_profile(c.profile).data_name
-        for t in c.tasks:
-            seen.setdefault((t, c.data, name), None)
+        for t in c.tasks:  # a DART style's labels and its executed actions are one file
+            seen.setdefault((t, data_style(c.data), name), None)
     return list(seen)
 
 

@@ -85,6 +85,9 @@ class Segment:
     smooth: bool = True  # ease in and out (free motion); False: constant speed (pushes)
     insertion: Insertion | None = None  # the insertion an alignment segment (or the carry to it) serves, for styles
     origin: np.ndarray | None = None  # (4, 4) where a push starts, for styles that split it
+    #: side -> where the nominal plan's move goes, for arms whose styled move deviates from it
+    #: on purpose (an offset carry): what a corrective controller would command instead
+    nominal: dict[str, np.ndarray] | None = None
 
 
 def travel(start: dict[str, np.ndarray], targets: dict[str, np.ndarray]) -> float:
