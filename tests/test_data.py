@@ -349,6 +349,8 @@ def test_a_dart_file_trains_on_its_labels_or_on_what_it_executed(tmp_path):
     from stair_bench.harness.data import DATA_CONDITIONS, action_key, data_style, describe_files
 
     assert {"deliberate_dart", "deliberate_dart_executed"} <= set(DATA_CONDITIONS)
+    styles = {s: generator_header("stack_lego", s)["config"]["style"] for s in ("deliberate", "deliberate_dart")}
+    assert styles["deliberate_dart"]["dart"] and "dart" not in styles["deliberate"]  # older files keep their header
     assert data_style("deliberate_dart_executed") == "deliberate_dart" and action_key("fluent") == "actions"
     offset = next(s for s in range(40) if np.random.default_rng([s, 7]).random() < 0.5)  # deliberate's offset draw
     path = generate("stack_lego", "deliberate_dart", 1, seed=offset, out=tmp_path, images=False, progress=False)

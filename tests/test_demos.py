@@ -40,7 +40,7 @@ def _params(slow_seeds=(1,)):
     return out
 
 
-@pytest.mark.parametrize("style", ["fluent", "deliberate"])
+@pytest.mark.parametrize("style", ["fluent", "deliberate", "deliberate_human"])
 @pytest.mark.parametrize(("task", "seed"), _params())
 def test_both_styles_solve_the_task(task, seed, style):
     d = demo(task, style, seed)
@@ -191,6 +191,55 @@ def test_deliberate_dart_executes_deliberate_and_labels_toward_the_plan():
     assert np.median(lat_label[near]) < 0.5 * np.median(lat_exec[near])
     straight = demo("stack_lego", "deliberate_dart", _offset_seeds(40).index(False))
     assert np.array_equal(straight.frames["actions"], straight.frames["executed_actions"])
+
+
+def test_deliberate_human_has_no_scripted_offset_and_corrects_only_what_it_has_seen():
+    """The careful operator: no offset carries; after every reach it holds still for at least
+    its reaction delay before anything else, each correction follows such a look, and a
+    correction reduces the held object's error across the approach."""
+    style = get_style("deliberate_human")
+    assert style.offset_prob == 0.0 and style.human is not None
+    made = 0
+    for seed in range(4):
+        d, trace = traced("coin_into_safe", "deliberate_human", seed)
+        assert d.success and not d.offset
+        names = [name for _, name, _ in trace]
+        for i, name in enumerate(names):
+            if name == "correct":
+                assert names[i - 1] == "look"
+                before, after = trace[i][0], trace[i + 1][0]
+                err = d.frames["pose_error"]
+                made += 1
+                assert np.hypot(*err[after, :2]) < np.hypot(*err[before, :2]) + 0.0005
+        op = style.episode(np.random.default_rng([seed, 7])).operator
+        for field in ("reaction_delay", "fitts_a", "fitts_b", "endpoint_cv", "accept", "check_pause"):
+            low, high = getattr(style.human, field)
+            assert low <= op[field] <= high
+    assert made >= 2  # the coin's tight slot draws corrections
+
+
+def test_minimum_jerk_reaches_and_fitts_timing():
+    """A reach on the minimum-jerk profile peaks at 15/8 of its mean speed (Flash and Hogan);
+    Fitts' law gives a tighter target a longer reach over the same distance."""
+    import dataclasses
+
+    from stair_bench.demos.demonstrator import move_steps
+    from stair_bench.demos.servo import TcpServo
+    from stair_bench.env import StairBenchEnv
+    from stair_bench.tasks.plan import Segment, shifted
+
+    env = StairBenchEnv("stack_bowls", obs_mode="state")
+    env.reset(seed=0)
+    servo = TcpServo(env)
+    path = []
+    servo.move({"right": shifted(servo.commanded["right"], [0.0, 0.05, 0.0])}, 60, smooth="minimum_jerk",
+               callback=lambda data: path.append(servo.commanded["right"][:3, 3].copy()))  # fmt: skip
+    speed = np.linalg.norm(np.diff(np.array(path), axis=0), axis=1)
+    assert speed.max() / speed.mean() == pytest.approx(15 / 8, rel=0.03)
+    seg = Segment("reach", "alignment", {}, fitts=(0.1, 0.15, 0.004))
+    tight = dataclasses.replace(seg, fitts=(0.1, 0.15, 0.001))
+    assert move_steps(tight, 0.04) > move_steps(seg, 0.04) > move_steps(seg, 0.01)
+    env.close()
 
 
 def test_unknown_style_is_a_clear_error():

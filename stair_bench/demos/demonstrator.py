@@ -110,6 +110,15 @@ class _Recorder:
         self.frame(obs)
 
 
+def move_steps(seg: Segment, distance: float) -> int:
+    """Control steps a segment's move of `distance` [m] takes: at its speed, or as Fitts' law
+    times it (MT = a + b log2(D / W + 1))."""
+    if seg.fitts is None:
+        return math.ceil(distance / seg.speed * HZ)
+    a, b, width = seg.fitts
+    return math.ceil((a + b * math.log2(distance / width + 1.0)) * HZ)
+
+
 def execute(servo: TcpServo, seg: Segment) -> None:
     """Run one segment: the move at its speed, then its pause."""
     for side in ARM_SIDES:
@@ -120,9 +129,9 @@ def execute(servo: TcpServo, seg: Segment) -> None:
     servo.set_gripper(seg.gripper)
     servo.nominal_targets = seg.nominal
     if seg.targets:
-        steps = math.ceil(travel(servo.commanded, seg.targets) / seg.speed * HZ)
+        steps = move_steps(seg, travel(servo.commanded, seg.targets))
         if steps:
-            servo.move(seg.targets, steps, smooth=seg.smooth)
+            servo.move(seg.targets, steps, smooth="minimum_jerk" if seg.fitts else seg.smooth)
     pause = round(seg.pause * HZ)
     if pause:
         servo.hold(pause)

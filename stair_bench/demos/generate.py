@@ -82,7 +82,8 @@ def output_path(out: str | Path, task: str, style: str) -> Path:
 def style_config(style) -> dict:
     """A style's parameters as its files record them: a field added later appears only where it
     is set, so the files of the styles that came before it keep the header they had."""
-    return {k: v for k, v in dataclasses.asdict(style).items() if not (k == "dart" and not v)}
+    later = {"dart": False, "human": None}  # fields added after files were first written, and their defaults
+    return {k: v for k, v in dataclasses.asdict(style).items() if not (k in later and v == later[k])}
 
 
 def generator_header(

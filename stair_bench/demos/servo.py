@@ -160,16 +160,20 @@ class TcpServo:
         gripper: dict[str, float] | None = None,
         callback=None,
         correct: bool = True,
-        smooth: bool = False,
+        smooth: bool | str = False,
     ) -> None:
         """Move the TCPs of `targets` to their (4, 4) poses over `steps` control steps (the
-        other arm holds its commanded pose): at constant speed, or easing in and out."""
+        other arm holds its commanded pose): at constant speed, easing in and out (`smooth`), or
+        on the minimum-jerk profile of human reaches (`smooth="minimum_jerk"`, Flash and Hogan
+        1985: 10 s^3 - 15 s^4 + 6 s^5)."""
         start = {side: self.commanded[side].copy() for side in targets}
         nominal = self._nominal_moves(targets)
         self.set_gripper(gripper or {})
         for k in range(1, steps + 1):
             s = k / steps
-            if smooth:
+            if smooth == "minimum_jerk":
+                s = s * s * s * (10 - 15 * s + 6 * s * s)
+            elif smooth:
                 s = s * s * (3 - 2 * s)
             previous = self._joints.copy()
             fast = set()

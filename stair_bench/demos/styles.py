@@ -41,6 +41,47 @@ from stair_bench.tasks.plan import RELEASE_PAUSE, TRANSPORT_SPEED, Segment, shif
 
 
 @dataclasses.dataclass(frozen=True)
+class HumanMotor:
+    """A careful teleoperator's motor and visual parameters (the deliberate_human style): the
+    ranges each episode draws its operator from, uniformly.
+
+    * Reaches follow the minimum-jerk profile (Flash and Hogan 1985) and last as Fitts' law
+      says, MT = a + b log2(D / W + 1) in MacKenzie's (1992) form, with W twice the fit's
+      capture range: slower where the tolerance is tighter. `fitts_a` and `fitts_b` span the
+      intercepts and slopes reported for aimed hand and stylus movements (MacKenzie 1992:
+      b of roughly 0.1-0.2 s/bit).
+    * Motor noise is signal-dependent (Harris and Wolpert 1998): a reach's endpoint misses its
+      aim by zero-mean Gaussian noise whose SD grows in proportion to the reach, `endpoint_cv`
+      of its amplitude across the approach (van Beers, Haggard and Wolpert 2004 measure
+      endpoint SDs of a few percent of the reach), and its orientation by `angle_sd` degrees.
+      Nothing is scripted off target: every deviation is this noise.
+    * Corrections are visual and late: an error is seen only `reaction_delay` after a move
+      ends (visual feedback latency, about 0.15-0.25 s), and corrected by a further, smaller
+      submovement if it exceeds what the operator accepts (`accept` of the capture range;
+      Meyer et al. 1988's optimised submovements), each with its own noise.
+    * Before the push, and after each correction, the operator dwells `check_pause` beyond
+      the reaction delay to check the fit, as a person does before committing to contact.
+    """
+
+    reaction_delay: tuple[float, float] = (0.15, 0.25)  # [s]
+    fitts_a: tuple[float, float] = (0.10, 0.25)  # [s]
+    fitts_b: tuple[float, float] = (0.10, 0.20)  # [s/bit]
+    endpoint_cv: tuple[float, float] = (0.02, 0.05)  # endpoint SD across the approach / reach amplitude
+    angle_sd: tuple[float, float] = (0.5, 2.0)  # [deg] orientation error of each reach
+    accept: tuple[float, float] = (0.3, 0.5)  # share of the capture range (and angle tolerance) left uncorrected
+    check_pause: tuple[float, float] = (0.2, 0.5)  # [s]
+    max_corrections: int = 4
+
+    def draw(self, rng: np.random.Generator) -> dict[str, float]:
+        """One operator: a value from each range."""
+        return {
+            f.name: float(rng.uniform(*getattr(self, f.name)))
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), tuple)
+        }
+
+
+@dataclasses.dataclass(frozen=True)
 class Style:
     name: str
     align_scale: float  # the insertion push runs at this fraction of the plan's speed
@@ -56,6 +97,8 @@ class Style:
     #: label each frame with the corrective controller's command toward the nominal plan, and
     #: keep the executed action beside it (DART: noise in what is executed, clean labels)
     dart: bool = False
+    #: a model of a careful human operator instead of the scripted deliberate alignment
+    human: HumanMotor | None = None
 
     def episode(self, rng: np.random.Generator, data: mujoco.MjData | None = None) -> StyledEpisode:
         """The style's choices for one episode (offset or not), drawn from `rng`; `data` is
@@ -90,8 +133,14 @@ DELIBERATE_NO_PAUSE = dataclasses.replace(
 #: move away from the plan: where a frame was carried off target, its label is what a corrective
 #: controller commands from there toward the nominal plan (Laskey et al. 2017, DART)
 DELIBERATE_DART = dataclasses.replace(DELIBERATE, name="deliberate_dart", dart=True)
+#: a careful human operator (`HumanMotor`): no scripted offsets, the deviations are its motor
+#: noise, corrected once seen; the release pause is deliberate's
+DELIBERATE_HUMAN = Style(
+    "deliberate_human", align_scale=0.25, approach_speed=0.02, release_pause=0.6, human=HumanMotor()
+)
 STYLES: dict[str, Style] = {
-    s.name: s for s in (FLUENT, DELIBERATE, DELIBERATE_NO_OFFSET, DELIBERATE_NO_PAUSE, DELIBERATE_DART)
+    s.name: s
+    for s in (FLUENT, DELIBERATE, DELIBERATE_NO_OFFSET, DELIBERATE_NO_PAUSE, DELIBERATE_DART, DELIBERATE_HUMAN)
 }
 
 
@@ -115,9 +164,15 @@ class StyledEpisode:
         self.style, self.rng, self.offset, self.data = style, rng, offset, data
         self._carried_off = False  # the carry ended off target...
         self._recovered = False  # ...and the offset approach has been made
+        #: the episode's operator (deliberate_human), drawn after the offset choice
+        self.operator = style.human.draw(rng) if style.human is not None else None
+        self.corrections = 0  # submovements made after a seen error (deliberate_human)
 
     def apply(self, seg: Segment) -> Iterator[Segment]:
         st = self.style
+        if self.operator is not None and seg.insertion is not None:
+            yield from self._human(seg)
+            return
         if seg.phase != "alignment":
             if seg.insertion is not None and self.offset and not self._carried_off:
                 yield self._carry_off(seg)
@@ -134,6 +189,76 @@ class StyledEpisode:
             yield from self._approach(seg)
         else:
             yield from self._push(seg)
+
+    # --- deliberate_human ------------------------------------------------------------------------
+    def _held(self, seg: Segment) -> tuple[np.ndarray, np.ndarray]:
+        """The held object's world pose now, and the TCP's pose in its frame."""
+        if self.data is None:
+            raise ValueError("deliberate_human needs the simulation it runs in: style.episode(rng, data)")
+        grip = seg.track if seg.track is not None else seg.insertion.grip
+        return body_pose(self.data, self.data.model.body(grip.body).id), grip.tcp_in_object
+
+    def _noisy(self, seg: Segment, tcp: np.ndarray, amplitude: float) -> np.ndarray:
+        """`tcp` as the operator's reach lands: off across the approach by zero-mean noise of
+        SD proportional to the reach, and turned about the fit's angular axis (or across)."""
+        op, ins = self.operator, seg.insertion
+        across = self.rng.normal(size=3) * op["endpoint_cv"] * amplitude
+        across -= (across @ ins.approach) * ins.approach
+        axis = ins.angle_axis if ins.angle_axis is not None else _across(ins.approach, self.rng)
+        turn = Rotation.from_rotvec(np.deg2rad(self.rng.normal() * op["angle_sd"]) * np.asarray(axis))
+        out = shifted(tcp, across)
+        out[:3, :3] = turn.as_matrix() @ tcp[:3, :3]
+        return out
+
+    def _fitts(self, seg: Segment) -> tuple[float, float, float]:
+        op = self.operator
+        return (op["fitts_a"], op["fitts_b"], 2.0 * seg.insertion.clearance)
+
+    def _look(self, seg: Segment, extra: float = 0.0) -> Segment:
+        """Hold still until the last move's result has been seen, and check it."""
+        op = self.operator
+        return dataclasses.replace(
+            seg, name="look", targets={}, gripper={}, pause=op["reaction_delay"] + extra, fitts=None
+        )
+
+    def _human(self, seg: Segment) -> Iterator[Segment]:
+        """The careful operator's version of a segment that serves an insertion."""
+        op, ins = self.operator, seg.insertion
+        ((side, target),) = seg.targets.items() if seg.targets else ((None, None),)
+        if seg.phase != "alignment":  # the carry over the target: a reach, which lands a little off
+            obj, tcp_in_obj = self._held(seg)
+            amplitude = float(np.linalg.norm((target @ np.linalg.inv(tcp_in_obj))[:3, 3] - obj[:3, 3]))
+            yield dataclasses.replace(seg, targets={side: self._noisy(seg, target, amplitude)})
+            return
+        if seg.name != "approach":  # the push (and a turn of the key): Fitts-timed, on the line
+            yield self._look(seg, op["check_pause"])
+            yield dataclasses.replace(seg, fitts=self._fitts(seg), pause=seg.pause + op["reaction_delay"])
+            return
+        yield self._look(seg, op["check_pause"])  # over the target: where is it?
+        obj, tcp_in_obj = self._held(seg)
+        aim = target @ np.linalg.inv(tcp_in_obj)  # the object at the start of the push
+        amplitude = float(np.linalg.norm(aim[:3, 3] - obj[:3, 3]))
+        yield dataclasses.replace(
+            seg, targets={side: self._noisy(seg, target, amplitude)}, fitts=self._fitts(seg), pause=0.0
+        )
+        for _ in range(self.style.human.max_corrections):
+            yield self._look(seg, op["check_pause"])
+            obj, _ = self._held(seg)
+            error = obj[:3, 3] - aim[:3, 3]
+            depth = (error @ ins.approach) * ins.approach  # along the line: where it is, not an error
+            across = error - depth
+            angle = Rotation.from_matrix(obj[:3, :3] @ aim[:3, :3].T).magnitude()
+            tight = ins.angle_tolerance if ins.angle_tolerance is not None else np.deg2rad(5.0)
+            if np.linalg.norm(across) <= op["accept"] * ins.clearance and angle <= op["accept"] * tight:
+                break
+            self.corrections += 1
+            on_line = shifted(aim, depth) @ tcp_in_obj  # the object put on the line where it is
+            yield dataclasses.replace(
+                seg, name="correct", targets={side: self._noisy(seg, on_line, float(np.linalg.norm(across)))},
+                fitts=self._fitts(seg), pause=0.0,
+            )  # fmt: skip
+        if seg.pause:  # the plan's settle before a tight push
+            yield dataclasses.replace(self._look(seg), pause=seg.pause)
 
     def _carry_off(self, seg: Segment) -> Segment:
         """The carry to the first insertion, ended off target: along the fit's tightest

@@ -88,6 +88,9 @@ class Segment:
     #: side -> where the nominal plan's move goes, for arms whose styled move deviates from it
     #: on purpose (an offset carry): what a corrective controller would command instead
     nominal: dict[str, np.ndarray] | None = None
+    #: Fitts timing (a [s], b [s/bit], W [m]): the move lasts a + b log2(D / W + 1) for its travel
+    #: D (MacKenzie's form), with a minimum-jerk profile, instead of running at `speed`
+    fitts: tuple[float, float, float] | None = None
 
 
 def travel(start: dict[str, np.ndarray], targets: dict[str, np.ndarray]) -> float:
