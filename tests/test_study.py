@@ -41,8 +41,10 @@ data = "fluent"
 def test_the_shipped_studies_plan_their_cells():
     paper = load_study(REPO / "studies" / "paper.toml")
     cells = paper.cells()
-    # nine rows x six tasks (one policy per task on the state track) x three training seeds
-    assert len(cells) == 9 * 6 * 3 and len({c.id for c in cells}) == len(cells)
+    # eleven rows x six tasks (one policy per task on the state track) x three training seeds
+    assert len(cells) == 11 * 6 * 3 and len({c.id for c in cells}) == len(cells)
+    assert {c.data for c in cells} >= {"deliberate_dart", "deliberate_human"}
+    assert len(load_study(REPO / "studies" / "styles.toml").cells()) == 4 * 2 * 3
     assert {c.seed for c in cells} == {0, 1, 2} and all(c.threads == 1 and c.batch == 8 for c in cells)
     assert cells[0].seed == 0 and cells[-1].seed == 2  # every row's first seed comes first
     recovery = {c.row for c in cells if dict(c.protocols).get("recovery")}

@@ -14,6 +14,11 @@ carry ends. They differ in the alignment:
 * deliberate_no_offset, deliberate_no_pause: the deliberate style without its offset carries
   (so without recoveries), or without any of its pauses: ablations that tell which part of
   deliberate data a policy learns from.
+* deliberate_dart: deliberate's executed motion, each frame labelled with the corrective
+  controller's command toward the nominal plan (`Segment.nominal`, `TcpServo.label`), the
+  executed actions kept beside the labels.
+* deliberate_human: a careful human operator (`HumanMotor`): noisy minimum-jerk reaches timed
+  by Fitts' law, corrected after a reaction delay; no scripted offsets.
 
 No alignment motion moves away from the target: the offset is already there when the
 alignment starts (the offset line is read from where the carry left the object), so a policy
