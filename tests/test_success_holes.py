@@ -89,7 +89,7 @@ def test_a_coaxial_cap_that_is_not_on_the_pen_is_no_success(case, offset):
     mujoco.mj_forward(env.model, env.data)
     assert env.task._axis_angle(env.data) < 1e-6  # coaxial, as the old test wanted
     evaluation = env.task.evaluate(env.data)
-    assert not evaluation.success and not evaluation.conditions["overlap"], (case, evaluation.conditions)
+    assert not evaluation.success and not env.task.goal_conditions(env.data)["overlap"], (case, evaluation.conditions)
 
 
 def flail(task: str, seed: int, per_step: bool, steps: int | None = None) -> dict:
@@ -168,3 +168,47 @@ def test_a_target_an_arm_props_up_or_pins_is_no_success(task, target, monkeypatc
     )
     ev = env.task.evaluate(env.data)
     assert not ev.success and not ev.conditions[f"{target}_free"]
+
+
+@pytest.mark.parametrize("task", ["stack_bowls", "insert_flowers", "stack_lego", "coin_into_safe"])
+def test_a_reset_or_blown_up_state_is_no_success_even_asked_directly(task):
+    """`task.evaluate` is the success path for every caller, not only the env: MuJoCo's
+    reset-to-origin data (every object where the model defines it, overlapping) and the state a
+    NaN leaves behind are failures, named `physics_ok`."""
+    env = solved(task, seed=31)
+    mujoco.mj_resetData(env.model, env.data)
+    mujoco.mj_forward(env.model, env.data)
+    evaluation = env.task.evaluate(env.data)
+    assert not evaluation.success and evaluation.conditions == {"physics_ok": False}
+    env = solved(task, seed=32)
+    env.data.qvel[:] = np.nan  # the next step blows up: MuJoCo warns and resets
+    mujoco.mj_step(env.model, env.data)
+    mujoco.mj_forward(env.model, env.data)
+    assert not env.task.evaluate(env.data).success
+
+
+@pytest.mark.parametrize("task", ["stack_bowls", "stack_lego", "insert_flowers", "coin_into_safe", "insert_pen_cap"])
+def test_a_finished_assembly_off_the_table_or_still_moving_is_no_success(task):
+    """The goal is on the table and at rest: the solved assembly moved rigidly onto the floor
+    beside the table fails `on_table`, and the solved assembly spinning fails
+    `assembly_at_rest`, however well its parts fit."""
+    from stair_bench.geometry import body_pose
+
+    env = solved(task, seed=33)
+    names = env.task.objects if env.task.resting is None else env.task.resting
+    dof = [env.task._dof_adr[n] for n in names]
+    env.data.qvel[dof[0] + 5] = 2.0  # the first goal object turning at 2 rad/s about z
+    mujoco.mj_forward(env.model, env.data)
+    spinning = env.task.evaluate(env.data)
+    assert not spinning.success and not spinning.conditions["assembly_at_rest"]
+    env = solved(task, seed=34)
+    floor = -env.model.geom("table").size[2] * 2 + 0.001  # the floor is the table's height below its top
+    for n in env.task.objects:  # rigidly: 1 m aside (beyond the table's edge) and down to the floor
+        pose = body_pose(env.data, env.task.body_id[n])
+        pose[:3, 3] += [0.0, 1.0, floor]
+        env.task.place(env.data, n, pose)
+    env.data.qvel[:] = 0
+    mujoco.mj_forward(env.model, env.data)
+    settle(env, 0.5)
+    grounded = env.task.evaluate(env.data)
+    assert not grounded.success and not grounded.conditions["on_table"], grounded.conditions

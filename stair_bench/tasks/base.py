@@ -27,6 +27,20 @@ LEVELS: tuple[str, ...] = ("easy", "middle", "hard")
 #: A task's target (vase, base brick, safe, large bowl) counts as standing while its z axis is
 #: within this of world z: a fit inside a knocked-over or upturned target is no success.
 TARGET_TILT_TOL = np.deg2rad(10.0)
+#: The objects that make up a finished goal rest: slower than this [m/s] and [rad/s] (a safe
+#: tipping off the table turns at ~2 rad/s; a fit a hand holds still stays well under both).
+REST_LINEAR, REST_ANGULAR = 0.02, 0.5
+#: A contact deeper than this [m] is an interpenetrating state (constructed by hand, or left
+#: by a blow-up), not a fit: the stiff contacts here settle within a fraction of a millimetre.
+DEEPEST_CONTACT = 0.003
+#: How far below the table top [m] an object's origin may sit and still be on the table.
+TABLE_MARGIN = 0.02
+#: MuJoCo's warnings that say the simulation blew up (it resets mjData when they fire).
+INSTABILITY_WARNINGS = (
+    int(mujoco.mjtWarning.mjWARN_BADQPOS),
+    int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    int(mujoco.mjtWarning.mjWARN_BADQACC),
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +90,9 @@ class Task(abc.ABC):
     #: Key conditions that say an arm holds something -> that arm: each must first turn true
     #: while that arm's `grasp` segment runs.
     grasp_keys: ClassVar[dict[str, str]] = {}
+    #: The objects that make up the finished goal: at success each rests, over the table
+    #: (None: every one of `objects`; a part that may still roll inside a closed target is left out).
+    resting: ClassVar[tuple[str, ...] | None] = None
 
     def __init__(self) -> None:
         self.model: mujoco.MjModel | None = None
@@ -105,6 +122,16 @@ class Task(abc.ABC):
         self.body_id = {n: model.body(n).id for n in self.objects}
         self.qpos_adr = {n: free_joint_qpos(model, n) for n in self.objects}
         self._dof_adr = {n: int(model.jnt_dofadr[model.body_jntadr[b]]) for n, b in self.body_id.items()}
+        goal = self.objects if self.resting is None else self.resting
+        self._rest_dofs = np.array([self._dof_adr[n] + np.arange(6) for n in goal], dtype=int).reshape(-1, 6)
+        self._rest_bodies = np.array([self.body_id[n] for n in goal], dtype=int)
+        self._goal_geoms = np.flatnonzero(np.isin(model.geom_bodyid, self._rest_bodies))
+        from stair_bench.robot import load_platform
+
+        platform = load_platform()
+        sx, sy, _ = platform.table_size
+        cx = platform.table_center_x
+        self._table = (cx - sx / 2, cx + sx / 2, -sy / 2, sy / 2)
 
     def untouched(self, data: mujoco.MjData, name: str) -> bool:
         """No body of either arm touches object `name`: a target that stands on its own, not
@@ -119,8 +146,48 @@ class Task(abc.ABC):
 
     # --- state queries -----------------------------------------------------------------
     @abc.abstractmethod
+    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
+        """The task's own named conditions of success (its docstring's "Success")."""
+
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
-        """Success only when the physical goal is met and holds."""
+        """Success only when the physical goal is met and holds: the simulated state is sound
+        (`sound`), every one of the task's `goal_conditions` holds, and the objects that make
+        up the goal rest over the table. The guard lives here, not only in the env, so that no
+        caller reads a success off a blown-up, reset or interpenetrating state."""
+        if not self.sound(data):
+            return Evaluation(False, {"physics_ok": False})
+        cond = self.goal_conditions(data)
+        vel = data.qvel[self._rest_dofs]  # (objects, 6): linear, then angular
+        cond["assembly_at_rest"] = bool(
+            (np.einsum("ij,ij->i", vel[:, :3], vel[:, :3]) < REST_LINEAR**2).all()
+            and (np.einsum("ij,ij->i", vel[:, 3:], vel[:, 3:]) < REST_ANGULAR**2).all()
+        )
+        pos = data.xpos[self._rest_bodies]
+        x0, x1, y0, y1 = self._table
+        cond["on_table"] = bool(
+            (pos[:, 2] > -TABLE_MARGIN).all()
+            and ((pos[:, 0] > x0) & (pos[:, 0] < x1) & (pos[:, 1] > y0) & (pos[:, 1] < y1)).all()
+        )
+        return Evaluation(all(cond.values()), cond)
+
+    def sound(self, data: mujoco.MjData) -> bool:
+        """Whether `data` is a state an episode can be in: finite, with no instability warning
+        (MuJoCo resets a blown-up state to the model's origin pose), its objects placed off
+        their model origin, and no part of the goal (`resting`) sunk deeper than DEEPEST_CONTACT
+        into anything (a stand knocked to the floor may land hard: not the goal's concern)."""
+        if any(data.warning[i].number for i in INSTABILITY_WARNINGS):
+            return False
+        if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+            return False
+        qpos0 = self.model.qpos0
+        if all(np.array_equal(data.qpos[a : a + 3], qpos0[a : a + 3]) for a in self.qpos_adr.values()):
+            return False  # every object where the model defines it: never placed (a reset mjData)
+        if data.ncon:
+            con = data.contact
+            deep = con.dist < -DEEPEST_CONTACT
+            if deep.any() and np.isin(con.geom[deep], self._goal_geoms).any():
+                return False
+        return True
 
     @abc.abstractmethod
     def in_alignment(self, data: mujoco.MjData) -> bool:

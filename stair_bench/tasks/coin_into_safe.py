@@ -40,7 +40,7 @@ import numpy as np
 
 from stair_bench.geometry import body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat
 from stair_bench.tasks import plan
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task
+from stair_bench.tasks.base import ContactProbe, Task
 from stair_bench.tasks.objects import BRASS, METAL, WOOD, Part
 from stair_bench.tasks.plan import Grip, Insertion, Segment
 from stair_bench.tasks.registry import register
@@ -81,6 +81,7 @@ class CoinIntoSafe(Task):
     }
     constructed_states = ("solved", "on_lid", "beside")
     objects = ("coin", "safe", "coin_stand")
+    resting = ("safe",)  # the coin may still roll on its edge inside the closed safe
     target_body = "safe"
     key_order = ("grasped", "entered", "through", "inside")
     grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
@@ -175,7 +176,7 @@ class CoinIntoSafe(Task):
             "inside": inside,
         }
 
-    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         cond = {
             "inside": self._inside(data),
             "safe_standing": self.standing(data, "safe"),
@@ -183,7 +184,7 @@ class CoinIntoSafe(Task):
             "released": not (self.arm_bodies & self._contacts.touching(data)),
             "fallen": self._coin_in_slot_frame(data)[2] < -SAFE_H / 2,
         }
-        return Evaluation(all(cond.values()), cond)
+        return cond
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._safe in self._contacts.touching(data):

@@ -37,7 +37,7 @@ import numpy as np
 
 from stair_bench.geometry import axis_frame, body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat, z_angle
 from stair_bench.tasks import plan
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
+from stair_bench.tasks.base import ContactProbe, Task, heading_from_base
 from stair_bench.tasks.objects import CERAMIC, PLANT, Material, Part
 from stair_bench.tasks.plan import Grip, Insertion, Segment
 from stair_bench.tasks.registry import register
@@ -73,6 +73,7 @@ class InsertFlowers(Task):
     }
     constructed_states = ("solved", "lying_beside", "in_holder")
     objects = ("flower", "vase", "holder")
+    resting = ("flower", "vase")  # the holder it came from is not part of the goal
     target_body = "vase"
     key_order = ("grasped", "entered", "inserted")
     grasp_keys: ClassVar[dict[str, str]] = {"grasped": "right"}
@@ -151,7 +152,7 @@ class InsertFlowers(Task):
             "inserted": self._inserted(data),
         }
 
-    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         released = not (self.arm_bodies & self._contacts.touching(data))
         speed = self.speed(data, "flower")
         cond = {
@@ -162,7 +163,7 @@ class InsertFlowers(Task):
             "released": released,
             "at_rest": speed < REST_SPEED,
         }
-        return Evaluation(all(cond.values()), cond)
+        return cond
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._vase in self._contacts.touching(data):

@@ -38,7 +38,7 @@ import numpy as np
 
 from stair_bench.geometry import axis_frame, body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat, z_angle
 from stair_bench.tasks import plan
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
+from stair_bench.tasks.base import ContactProbe, Task, heading_from_base
 from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
 from stair_bench.tasks.plan import Grip, Insertion, Segment
 from stair_bench.tasks.registry import register
@@ -74,6 +74,7 @@ class InsertPenCap(Task):
     }
     constructed_states = ("solved", "cap_beside", "cap_lying")
     objects = ("pen", "cap", "pen_cup")
+    resting = ("pen", "cap")  # held aloft over the table; the cup is not part of the goal
     target_body = "pen"
     key_order = ("pen_grasped", "cap_grasped", "entered", "capped")
     grasp_keys: ClassVar[dict[str, str]] = {"pen_grasped": "left", "cap_grasped": "right"}
@@ -149,7 +150,7 @@ class InsertPenCap(Task):
             "capped": overlap >= OVERLAP and self._axis_angle(data) < COAXIAL_TOL,
         }
 
-    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         overlap = self._overlap(data)
         relative = self.velocity(data, "cap") - self.velocity(data, "pen")
         cond = {
@@ -158,7 +159,7 @@ class InsertPenCap(Task):
             "released": not (self.arm_bodies & self._cap_contacts.touching(data)),
             "at_rest": float(np.linalg.norm(relative)) < REST_SPEED,
         }
-        return Evaluation(all(cond.values()), cond)
+        return cond
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._pen in self._cap_contacts.touching(data):

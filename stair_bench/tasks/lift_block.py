@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 
 from stair_bench.geometry import body_pose, yaw_quat
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task
+from stair_bench.tasks.base import ContactProbe, Task
 from stair_bench.tasks.registry import register
 
 HALF_SIZE_M = 0.02
@@ -77,10 +77,10 @@ class LiftBlock(Task):
         lifted = data.xpos[self._body, 2] - HALF_SIZE_M > 0.5 * LIFT_HEIGHT_M
         return {"grasped": grasped, "lifted": bool(lifted)}
 
-    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         held = self._held(data)
         high = bool(data.xpos[self._body, 2] - HALF_SIZE_M >= LIFT_HEIGHT_M)
-        return Evaluation(held and high, {"held": held, "high": high})
+        return {"held": held, "high": high}
 
     def target_pose(self, data: mujoco.MjData) -> np.ndarray:
         """The cube as it is, raised by the lift height."""

@@ -51,7 +51,7 @@ import numpy as np
 
 from stair_bench.geometry import body_pose, frame_pose, pose_matrix, tilted_down, yaw_matrix, yaw_quat
 from stair_bench.tasks import plan
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
+from stair_bench.tasks.base import ContactProbe, Task, heading_from_base
 from stair_bench.tasks.objects import BRASS, METAL, PLASTIC, WOOD, Material, Part
 from stair_bench.tasks.plan import Grip, Insertion, Segment
 from stair_bench.tasks.registry import register
@@ -118,6 +118,7 @@ class OpenLock(Task):
     }
     constructed_states = ("solved", "key_in_not_turned", "key_on_lock")
     objects = ("lock", "key", "key_stand")
+    resting = ("lock",)  # the key turns in it; its stand is not part of the goal
     target_body = "lock"
     # `turned` (80 degrees) is left out: the cam frees the shackle, and the episode ends, before it
     key_order = ("lock_held", "key_grasped", "contact", "inserted", "open")
@@ -330,7 +331,7 @@ class OpenLock(Task):
         m = self.mechanism(data)
         return any(not lo - slack <= m[name] <= hi + slack for name, (lo, hi, slack) in MECHANISM_RANGES.items())
 
-    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         m = self.mechanism(data)
         cond = {
             "shackle_open": m["shackle"] >= SHACKLE_OPEN,
@@ -338,7 +339,7 @@ class OpenLock(Task):
             "cylinder_turned": m["cylinder"] >= CYLINDER_TURNED,
             "not_forced": not self.forced(data),
         }
-        return Evaluation(all(cond.values()), cond)
+        return cond
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._key_contacts.touching(data) & (self._mechanism | {self._lock}):

@@ -35,7 +35,7 @@ import numpy as np
 
 from stair_bench.geometry import axis_frame, body_pose, pose_matrix, tilt_angle, tilted_down, yaw_quat, z_angle
 from stair_bench.tasks import plan
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
+from stair_bench.tasks.base import ContactProbe, Task, heading_from_base
 from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
 from stair_bench.tasks.plan import Grip, Insertion, Segment
 from stair_bench.tasks.registry import register
@@ -133,7 +133,7 @@ class StackBowls(Task):
             "placed": self._placed(data),
         }
 
-    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         touching = self._contacts.touching(data)
         released = not (self.arm_bodies & touching)
         speed = self.speed(data, "small_bowl")
@@ -145,7 +145,7 @@ class StackBowls(Task):
             "upright": bool(upright),
             "large_bowl_free": self.untouched(data, "large_bowl"),
         }
-        return Evaluation(all(cond.values()), cond)
+        return cond
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         touching = self._contacts.touching(data)

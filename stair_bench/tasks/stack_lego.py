@@ -39,7 +39,7 @@ import trimesh
 
 from stair_bench.geometry import body_pose, pose_matrix, tilted_down, yaw_matrix, yaw_quat, z_angle
 from stair_bench.tasks import plan
-from stair_bench.tasks.base import ContactProbe, Evaluation, Task, heading_from_base
+from stair_bench.tasks.base import ContactProbe, Task, heading_from_base
 from stair_bench.tasks.objects import HOLLOW_PLASTIC, PLASTIC, Part
 from stair_bench.tasks.plan import Grip, Insertion, Segment
 from stair_bench.tasks.registry import register
@@ -176,7 +176,7 @@ class StackLego(Task):
         touching = self._contacts.touching(data)
         return {"grasped": self._fingers <= touching, "contact": self._base in touching, "seated": self._flush(data)}
 
-    def evaluate(self, data: mujoco.MjData) -> Evaluation:
+    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         released = not (self.arm_bodies & self._contacts.touching(data))
         speed = self.speed(data, "lego_brick")
         cond = {
@@ -186,7 +186,7 @@ class StackLego(Task):
             "released": released,
             "at_rest": speed < REST_SPEED,
         }
-        return Evaluation(all(cond.values()), cond)
+        return cond
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._base in self._contacts.touching(data):
