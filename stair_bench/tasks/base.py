@@ -125,6 +125,8 @@ class Task(abc.ABC):
         goal = self.objects if self.resting is None else self.resting
         self._rest_dofs = np.array([self._dof_adr[n] + np.arange(6) for n in goal], dtype=int).reshape(-1, 6)
         self._rest_bodies = np.array([self.body_id[n] for n in goal], dtype=int)
+        self._object_pos = np.array([a + np.arange(3) for a in self.qpos_adr.values()], dtype=int).reshape(-1)
+        self._origin = model.qpos0[self._object_pos].tolist()
         self._goal_geoms = np.flatnonzero(np.isin(model.geom_bodyid, self._rest_bodies))
         from stair_bench.robot import load_platform
 
@@ -157,16 +159,15 @@ class Task(abc.ABC):
         if not self.sound(data):
             return Evaluation(False, {"physics_ok": False})
         cond = self.goal_conditions(data)
-        vel = data.qvel[self._rest_dofs]  # (objects, 6): linear, then angular
-        cond["assembly_at_rest"] = bool(
-            (np.einsum("ij,ij->i", vel[:, :3], vel[:, :3]) < REST_LINEAR**2).all()
-            and (np.einsum("ij,ij->i", vel[:, 3:], vel[:, 3:]) < REST_ANGULAR**2).all()
+        # plain floats over the few goal objects: every control step asks
+        lin, ang = REST_LINEAR**2, REST_ANGULAR**2
+        cond["assembly_at_rest"] = all(
+            a * a + b * b + c * c < lin and d * d + e * e + f * f < ang
+            for a, b, c, d, e, f in data.qvel[self._rest_dofs].tolist()
         )
-        pos = data.xpos[self._rest_bodies]
         x0, x1, y0, y1 = self._table
-        cond["on_table"] = bool(
-            (pos[:, 2] > -TABLE_MARGIN).all()
-            and ((pos[:, 0] > x0) & (pos[:, 0] < x1) & (pos[:, 1] > y0) & (pos[:, 1] < y1)).all()
+        cond["on_table"] = all(
+            z > -TABLE_MARGIN and x0 < x < x1 and y0 < y < y1 for x, y, z in data.xpos[self._rest_bodies].tolist()
         )
         return Evaluation(all(cond.values()), cond)
 
@@ -177,10 +178,9 @@ class Task(abc.ABC):
         into anything (a stand knocked to the floor may land hard: not the goal's concern)."""
         if any(data.warning[i].number for i in INSTABILITY_WARNINGS):
             return False
-        if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
-            return False
-        qpos0 = self.model.qpos0
-        if all(np.array_equal(data.qpos[a : a + 3], qpos0[a : a + 3]) for a in self.qpos_adr.values()):
+        if not (math.isfinite(float(data.qpos.sum())) and math.isfinite(float(data.qvel.sum()))):
+            return False  # a NaN or an infinity anywhere makes its sum one
+        if data.qpos[self._object_pos].tolist() == self._origin:
             return False  # every object where the model defines it: never placed (a reset mjData)
         if data.ncon:
             con = data.contact
