@@ -212,3 +212,71 @@ def test_a_finished_assembly_off_the_table_or_still_moving_is_no_success(task):
     settle(env, 0.5)
     grounded = env.task.evaluate(env.data)
     assert not grounded.success and not grounded.conditions["on_table"], grounded.conditions
+
+
+def _moved(task: str, name: str, shift=(0.0, 0.0, 0.0), frame: str | None = None, rot=None):
+    """The task's constructed solved state with object `name` moved by `shift` [m] (in the
+    frame of body `frame`, world if None) and optionally turned to `rot`: interpenetrating on
+    purpose, so the goal's own tests are asked directly."""
+    from stair_bench.geometry import body_pose
+
+    env = state_env(task)
+    env.reset(seed=41)
+    env.task.construct(env.data, "solved")
+    mujoco.mj_forward(env.model, env.data)
+    pose = body_pose(env.data, env.task.body_id[name])
+    axes = np.eye(3) if frame is None else body_pose(env.data, env.task.body_id[frame])[:3, :3]
+    pose[:3, 3] += axes @ np.asarray(shift)
+    if rot is not None:
+        pose[:3, :3] = axes @ rot
+    env.task.place(env.data, name, pose)
+    env.data.qvel[:] = 0
+    mujoco.mj_forward(env.model, env.data)
+    return env
+
+
+def test_the_coin_counts_inside_only_with_all_of_it_inside():
+    """A coin's centre inside the safe is not the coin inside: one standing face-on to a side
+    wall with its centre 2 mm from it pokes through, one lying in the floor slab is sunk in it."""
+    from stair_bench.tasks.coin_into_safe import COIN_R, SAFE_H, SAFE_HALF, WALL
+
+    inner_x = SAFE_HALF[0] - WALL
+    upright_face_y = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # upright, its axis along safe y
+    # in the safe's frame: the safe's origin is its floor's underside centre
+    wall = _moved("coin_into_safe", "coin", frame="safe", rot=upright_face_y)
+    from stair_bench.geometry import body_pose
+
+    safe = body_pose(wall.data, wall.task.body_id["safe"])
+
+    def put(env, local, rot):
+        pose = np.eye(4)
+        pose[:3, :3] = safe[:3, :3] @ rot
+        pose[:3, 3] = safe[:3, :3] @ np.asarray(local) + safe[:3, 3]
+        env.task.place(env.data, "coin", pose)
+        env.data.qvel[:] = 0
+        mujoco.mj_forward(env.model, env.data)
+        return env.task.goal_conditions(env.data)["inside"]
+
+    assert put(wall, [0.0, 0.0, SAFE_H / 2], upright_face_y)  # in the middle: inside
+    assert not put(wall, [inner_x - 0.002, 0.0, SAFE_H / 2], upright_face_y)  # through the wall
+    assert not put(wall, [0.0, 0.0, WALL / 2], np.eye(3))  # flat, in the floor slab
+    assert put(wall, [0.0, 0.0, WALL + 0.0012], np.eye(3))  # flat on the floor
+    assert not put(wall, [0.0, 0.0, SAFE_H - COIN_R], upright_face_y)  # its top up in the lid
+
+
+def test_a_cap_off_the_pens_axis_by_more_than_the_bore_allows_is_not_on_it():
+    """The pen fits the bore within 0.6 mm: a cap whose mouth sits 3 mm off the pen's axis at
+    full depth cannot be on it, whatever its overlap along the axis."""
+    on = _moved("insert_pen_cap", "cap")
+    assert on.task.goal_conditions(on.data)["overlap"]
+    off = _moved("insert_pen_cap", "cap", shift=(0.003, 0.0, 0.0), frame="pen")
+    assert not off.task.goal_conditions(off.data)["overlap"] and off.task._overlap(off.data) == 0.0
+
+
+@pytest.mark.parametrize(("shift", "why"), [((0.0, 0.0, -0.05), "through the vase's floor"),
+                                            ((0.004, 0.0, 0.0), "4 mm off in a bore that leaves 2.5 mm")])  # fmt: skip
+def test_a_stem_through_the_floor_or_wider_than_the_bore_allows_is_not_inserted(shift, why):
+    ok = _moved("insert_flowers", "flower")
+    assert ok.task.goal_conditions(ok.data)["inserted"]
+    bad = _moved("insert_flowers", "flower", shift=shift, frame="vase")
+    assert not bad.task.goal_conditions(bad.data)["inserted"], why

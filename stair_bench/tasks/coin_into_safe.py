@@ -55,6 +55,7 @@ SAFE_X, SAFE_Y = (0.33, 0.38), (-0.18, -0.12)
 STAND_X, STAND_Y = (0.26, 0.31), (-0.37, -0.31)
 YAW_RANGE = (-np.deg2rad(20), np.deg2rad(20))
 GRASP_ABOVE_CENTRE = 0.013  # TCP above the coin's centre: the pads hold its top edge
+FIT_TOL = 0.0005  # [m] contacts here settle this far into a surface; deeper is interpenetration
 INSERT_DEPTH = 0.008  # coin's lowest point below the lid top when the arm lets go (pads 4 mm above it)
 
 
@@ -149,10 +150,20 @@ class CoinIntoSafe(Task):
         return slot[:3, :3].T @ (data.xpos[self._coin] - slot[:3, 3])
 
     def _inside(self, data: mujoco.MjData) -> bool:
-        x, y, z = self._coin_in_slot_frame(data)
-        below_lid = z < -(LID + COIN_R * 0.99)
-        within = abs(x) < SAFE_HALF[0] - WALL and abs(y) < SAFE_HALF[1] - WALL and z > -SAFE_H
-        return bool(below_lid and within)
+        """The whole coin inside the safe's interior: its extent (a disc of COIN_R, 2 COIN_HALF
+        thick, at its own tilt) within the walls, above the floor and below the lid's underside,
+        to within FIT_TOL. A coin wedged in the slot, or sunk into a wall or the floor, is not."""
+        slot = self._slot_frame(data)
+        x, y, z = slot[:3, :3].T @ (data.xpos[self._coin] - slot[:3, 3])
+        n = slot[:3, :3].T @ data.xmat[self._coin].reshape(3, 3)[:, 2]  # the coin's axis, safe frame
+        ext = COIN_R * np.sqrt(np.clip(1.0 - n * n, 0.0, 1.0)) + COIN_HALF * np.abs(n)  # half extents
+        inner_x, inner_y = SAFE_HALF[0] - WALL, SAFE_HALF[1] - WALL
+        return bool(
+            abs(x) + ext[0] < inner_x + FIT_TOL
+            and abs(y) + ext[1] < inner_y + FIT_TOL
+            and z + ext[2] < -LID + FIT_TOL
+            and z - ext[2] > -SAFE_H + WALL - FIT_TOL
+        )
 
     def _plane_angle(self, data: mujoco.MjData) -> float:
         """Angle between the coin's plane and the slot's plane (0 = aligned)."""

@@ -16,9 +16,11 @@ Randomisation
     Holder centre x in [0.26, 0.32] m, y in [-0.38, -0.32] m; vase x in [0.30, 0.36] m,
     y in [-0.18, -0.12] m. The flower starts in the holder and leans to rest during reset.
 Success
-    The stem's bottom is at least 30 mm below the top of the neck, its axis passes through
-    the bore, tilt < 15 deg, the flower is at rest, no part of either arm touches it or the vase, and the vase
-    stands (its axis within 10 deg of vertical).
+    The stem's bottom is at least 30 mm below the top of the neck and inside the vase (above
+    its floor, within its wall), the stem passes through the bore with its 3 mm radius (its
+    axis within 2.5 mm of the neck's), tilt < 15 deg, the flower is at rest, no part of either
+    arm touches it or the vase, and the vase stands (its axis within 10 deg of vertical). As
+    on every task (`Task.evaluate`): the state is sound, and flower and vase rest over the table.
 Alignment phase
     The stem's bottom is within 25 mm (horizontally) of the neck's axis and less than 40 mm
     above the neck's top, or the flower touches the vase.
@@ -54,6 +56,7 @@ GOAL_DEPTH = 0.035  # where the arm releases it
 TILT_TOL = np.deg2rad(15.0)
 GRASP_ON_STEM = 0.075  # TCP height above the stem's bottom
 REST_SPEED = 0.01
+FIT_TOL = 0.0005  # [m] contacts here settle this far into a surface; deeper is interpenetration
 HEAD = Material(density=150.0, friction=(1.0, 0.005, 0.0001))  # petals: light
 
 
@@ -130,14 +133,18 @@ class InsertFlowers(Task):
         return z_angle(data, self._vase, self._flower)
 
     def _through_bore(self, data: mujoco.MjData) -> bool:
-        """The stem axis crosses the neck's top plane inside the bore."""
+        """The stem crosses the neck's top plane inside the bore, its radius and all (to within
+        FIT_TOL), and its end lies inside the vase: above the floor, within the body's wall."""
         rot_v = data.xmat[self._vase].reshape(3, 3)
         bottom = rot_v.T @ (data.xpos[self._flower] - self._neck_top(data))
         axis = rot_v.T @ data.xmat[self._flower].reshape(3, 3)[:, 2]
         if axis[2] < 0.2 or bottom[2] > 0:
             return False
         at_top = bottom + axis * (-bottom[2] / axis[2])
-        return bool(np.hypot(at_top[0], at_top[1]) < NECK_R)
+        in_bore = np.hypot(at_top[0], at_top[1]) < NECK_R - STEM_R + FIT_TOL
+        above_floor = bottom[2] > VASE_FLOOR - NECK_TOP - FIT_TOL
+        within = np.hypot(bottom[0], bottom[1]) < VASE_R - VASE_WALL - STEM_R + FIT_TOL
+        return bool(in_bore and above_floor and within)
 
     def _inserted(self, data: mujoco.MjData, depth: float = DEPTH) -> bool:
         return bool(self._bottom_error(data)[2] <= -depth and self._through_bore(data))

@@ -17,8 +17,10 @@ Randomisation
     y in [-0.20, -0.14] m; both at any yaw. The pen leans to rest in its cup during reset.
 Success
     The cap is on the pen: the pen's end inside the bore, between 15 mm of overlap and the
-    bore's 35 mm depth, axes within 5 deg; no part of either arm touches the cap and it is
-    at rest on the pen.
+    bore's 35 mm depth, the mouth within 1.6 mm of the pen's axis (the 0.6 mm clearance, the
+    tilt it allows and the contacts' give), axes within 5 deg; no part of either arm touches
+    the cap and it is at rest on the pen. As on every task (`Task.evaluate`): the state is
+    sound, and pen and cap rest (held still) over the table.
 Alignment phase
     The cap's mouth is within 25 mm (across the pen axis) and 40 mm (along it) of the pen's
     end, or the cap touches the pen.
@@ -50,6 +52,9 @@ CUP_X, CUP_Y = (0.26, 0.32), (0.14, 0.20)
 CAP_X, CAP_Y = (0.28, 0.34), (-0.20, -0.14)
 MEET = np.array([0.32, 0.0, 0.015])  # where the left arm holds the pen's bottom end
 OVERLAP = 0.015
+#: [m] how far off the pen's axis the mouth of a cap on it may sit beyond the radial clearance:
+#: the tilt the 0.6 mm clearance allows over the bore's depth, and the contacts' give
+MOUTH_TOL = 0.001
 GOAL_OVERLAP = 0.025
 COAXIAL_TOL = np.deg2rad(5.0)
 PEN_GRASP = 0.05  # left TCP above the pen's bottom
@@ -133,8 +138,8 @@ class InsertPenCap(Task):
         the mouth around the pen's axis, below the end, and no deeper than the bore (a cap
         beyond the pen's far end, or under a pen held above it, is coaxial but not on it)."""
         d = self._mouth_error(data)
-        if np.hypot(d[0], d[1]) > CAP_BORE or d[2] > 0 or -d[2] > CAP_DEPTH + 0.001:
-            return 0.0
+        if np.hypot(d[0], d[1]) > CAP_BORE - PEN_R + MOUTH_TOL or d[2] > 0 or -d[2] > CAP_DEPTH + 0.001:
+            return 0.0  # off the pen's axis by more than the bore lets a cap on it be
         return float(-d[2])
 
     # --- state queries --------------------------------------------------------------------
