@@ -173,6 +173,7 @@ class StairBenchEnv(gym.Env):
         self.physics_error = None
         self.data.qpos[self.robot.qpos_adr] = self.robot.home_ctrl
         self.data.ctrl[self._act] = self.robot.home_ctrl
+        self.task.begin_episode()
         self.task.initialize_episode(self.data, self.np_random)
         mujoco.mj_forward(self.model, self.data)
         settle = round(self.task.settle_time / self.model.opt.timestep)
@@ -194,7 +195,12 @@ class StairBenchEnv(gym.Env):
             raise ShapeError(f"Action contains NaN or infinite values: {action}")
         # Out-of-range targets are clipped to the actuators' ranges, as the hardware does.
         self.data.ctrl[self._act] = np.minimum(np.maximum(action, self.robot.ctrl_low), self.robot.ctrl_high)
-        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        if self.task.watches(self.data):  # a transient could defeat a mechanism: check each substep
+            for _ in range(self.substeps):
+                mujoco.mj_step(self.model, self.data)
+                self.task.watch(self.data)
+        else:
+            mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         # mj_step leaves positions and contacts from before its last integration: recompute
         # them, so images, success and the task's tests all see the state that qpos holds.
         # Positions (kinematics, contacts) and velocities are all they read; the acceleration

@@ -6,6 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from stair_bench.env import StairBenchEnv
 from tests.task_helpers import settle, state_env
 
 
@@ -106,7 +107,55 @@ def test_a_shackle_driven_past_its_stop_counts_as_forced():
     env.data.qpos[env.model.jnt_qposadr[env.model.joint("lock_shackle").id]] = 0.02
     mujoco.mj_forward(env.model, env.data)
     ev = env.task.evaluate(env.data)
-    assert ev.conditions["shackle_open"] and not ev.conditions["not_forced"] and not ev.success
+    assert ev.conditions["shackle_open"] and not ev.conditions["never_forced"] and not ev.success
+    # the shackle back in range: the blow still smashed the lock, for the rest of the episode
+    env.data.qpos[env.model.jnt_qposadr[env.model.joint("lock_shackle").id]] = 0.012
+    mujoco.mj_forward(env.model, env.data)
+    again = env.task.evaluate(env.data)
+    assert not again.conditions["never_forced"] and not again.success
+    env.reset(seed=5)  # a new episode forgets it
+    assert env.task.evaluate(env.data).conditions["never_forced"]
+
+
+def test_a_turn_through_the_stop_without_the_pin_held_down_opens_nothing():
+    """The tab under its stop with the pin above its unlock depth (a short key whose pin a sudden
+    turn kicked down for a few milliseconds) is latched: the lock then sprung open is no success
+    in that episode; the next episode starts clean."""
+    from stair_bench.tasks.open_lock import TAB_UNDER_STOP, UNLOCK_DEPTH
+
+    env = _lock_env("key_in_not_turned")
+    cyl = env.model.jnt_qposadr[env.model.joint("lock_cylinder").id]
+    pin = env.model.jnt_qposadr[env.model.joint("lock_pin").id]
+    env.data.qpos[cyl] = np.mean(TAB_UNDER_STOP)
+    env.data.qpos[pin] = UNLOCK_DEPTH - 0.0015
+    env.task.watch(env.data)  # one substep of the turn, seen
+    env.task.construct(env.data, "solved")
+    mujoco.mj_forward(env.model, env.data)
+    ev = env.task.evaluate(env.data)
+    assert ev.conditions["shackle_open"] and not ev.conditions["pin_held"] and not ev.success
+    env.reset(seed=3)
+    env.task.construct(env.data, "solved")
+    mujoco.mj_forward(env.model, env.data)
+    assert env.task.evaluate(env.data).success
+
+
+def test_the_env_watches_every_substep_while_the_key_is_in_the_lock(monkeypatch):
+    """A turn through the stop can take less than a control step, so while the key is in the
+    keyway (or the cylinder off rest) each physics substep is checked, with the physics the same."""
+    env = _lock_env("key_in_not_turned")
+    ref = StairBenchEnv("open_lock", obs_mode="state", terminate_on_success=False)
+    ref.reset(seed=3)
+    ref.task.construct(ref.data, "key_in_not_turned")
+    mujoco.mj_forward(ref.model, ref.data)
+    seen = []
+    monkeypatch.setattr(type(env.task), "watch", lambda self, data: seen.append(float(data.time)))
+    hold = env.data.ctrl[env.robot.actuator_ids].astype(np.float32)
+    assert env.task.watches(env.data)
+    env.step(hold)
+    assert len(seen) == env.substeps and len(set(seen)) == env.substeps
+    monkeypatch.setattr(type(ref.task), "watches", lambda self, data: False)
+    ref.step(hold)
+    assert np.array_equal(env.data.qpos, ref.data.qpos) and np.array_equal(env.data.qvel, ref.data.qvel)
 
 
 def test_an_open_shackle_without_the_key_in_the_keyway_is_no_success():

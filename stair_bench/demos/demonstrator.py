@@ -25,9 +25,11 @@ from stair_bench.tasks.plan import HZ, Segment, travel
 
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step integrates: exact replay
 #: What a (task, style, seed) demonstration is, as a number: bumped whenever a change alters what
-#: one records (1: to 2026-12-18; 2: the deliberate style's offsets come from the carry). Files
-#: record it, so a file of another version is other data, refused rather than mixed in.
-DEMONSTRATOR_VERSION = 2
+#: one records (1: to 2026-12-18; 2: the deliberate style's offsets come from the carry; 3: an
+#: episode ends at a success that also asks the goal to rest over the table, with the lock's pin
+#: watched through the turn). Files record it, so a file of another version is other data,
+#: refused rather than mixed in.
+DEMONSTRATOR_VERSION = 3
 SETTLE_AFTER_PLAN = 1.5  # [s] the plan done, how long to wait for success before calling it failed
 
 

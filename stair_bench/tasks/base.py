@@ -119,6 +119,7 @@ class Task(abc.ABC):
         # (a part left leaning on a hand is held by it)
         self.arm_bodies = frozenset(b for bodies in robot.bodies.values() for b in bodies)
         self._probes: dict[str, ContactProbe] = {}
+        self._latched: dict[str, bool] = {}
         self.body_id = {n: model.body(n).id for n in self.objects}
         self.qpos_adr = {n: free_joint_qpos(model, n) for n in self.objects}
         self._dof_adr = {n: int(model.jnt_dofadr[model.body_jntadr[b]]) for n, b in self.body_id.items()}
@@ -159,6 +160,9 @@ class Task(abc.ABC):
         if not self.sound(data):
             return Evaluation(False, {"physics_ok": False})
         cond = self.goal_conditions(data)
+        for name, ok in self.latched_conditions(data).items():  # false for good once violated
+            self.latch(name, ok)
+        cond.update(self._latched)
         # plain floats over the few goal objects: every control step asks
         lin, ang = REST_LINEAR**2, REST_ANGULAR**2
         cond["assembly_at_rest"] = all(
@@ -170,6 +174,32 @@ class Task(abc.ABC):
             z > -TABLE_MARGIN and x0 < x < x1 and y0 < y < y1 for x, y, z in data.xpos[self._rest_bodies].tolist()
         )
         return Evaluation(all(cond.values()), cond)
+
+    def begin_episode(self) -> None:
+        """Forget what the last episode's latched conditions recorded (`env.reset` calls it)."""
+        self._latched = {}
+
+    def latched_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
+        """Conditions that must hold at every evaluated step of an episode, not only at its
+        end: once one is false, `evaluate` keeps it false until the next `begin_episode`
+        (a lock smashed open stays smashed). Default: none."""
+        return {}
+
+    def watches(self, data: mujoco.MjData) -> bool:
+        """Whether the next control step must be checked at every physics substep (`watch`):
+        where a transient shorter than a control step could defeat a mechanism. Default: never."""
+        return False
+
+    def watch(self, data: mujoco.MjData) -> None:
+        """Check one physics substep (joint positions only: the kinematics are not recomputed
+        between substeps) and latch what it violates, as `latched_conditions` do. Default:
+        the latched conditions themselves."""
+        for name, ok in self.latched_conditions(data).items():
+            self.latch(name, ok)
+
+    def latch(self, name: str, ok: bool) -> None:
+        """Record a latched condition's value now: false for good once false."""
+        self._latched[name] = self._latched.get(name, True) and ok
 
     def sound(self, data: mujoco.MjData) -> bool:
         """Whether `data` is a state an episode can be in: finite, with no instability warning

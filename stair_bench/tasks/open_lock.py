@@ -28,7 +28,11 @@ Success
     The shackle has risen >= 8 mm out of the body with the key in the lock (the blade's tip
     within 3 mm of the keyway's axis and >= 10 mm below the plate), the cylinder turned off
     its rest (>= 5 deg: ~48 deg as the shackle comes out, ~10 deg once the key is let go),
-    and no mechanism joint beyond its range.
+    and, latched over the episode, no mechanism joint ever beyond its range (at the control
+    rate) and the pin held past its unlock depth whenever the tab was under its stop (checked
+    at every physics substep while the key is in the lock: a sudden turn can slip the tab of a
+    short key's pin under the stop in a few milliseconds). As on every task: the state is
+    sound and the lock rests over the table.
     Without the key the shackle can only rise when a blow drives a contact through (MuJoCo's
     limits and contacts are soft): random arms that smash the lock did so on 7 of 20 seeds,
     with the pin, cylinder or shackle far outside their ranges.
@@ -84,6 +88,10 @@ KEY_IN_RADIUS, KEY_IN_DEPTH = 0.003, 0.010  # the blade's tip: off the keyway's 
 # Stiff joint limits (MuJoCo's default 0.02 s lets a 10 g shackle on its spring sink 2 mm past its stop)
 MECHANISM_LIMIT = [0.004, 1.0]
 # name: (low, high, slack): each mechanism joint's range and how far past it counts as forced
+#: [rad] the cylinder turns the pin's tab (10.25 mm out, 2 mm wide) under its stop (1.5-3.5 mm
+#: aside) between about 3 and 27 deg; the inner part of that span, where the pin must be down
+TAB_UNDER_STOP = (np.deg2rad(4.0), np.deg2rad(24.0))
+PIN_SLACK = 0.0003  # [m] the pin may ride this much above its unlock depth on the tab's corner
 MECHANISM_RANGES = {"pin": (0.0, 0.005, 0.0005), "cylinder": (0.0, np.pi / 2, 0.05), "shackle": (0.0, 0.012, 0.0005)}
 LOCK_X, LOCK_Y = (0.26, 0.30), (-0.10, -0.04)
 STAND_X, STAND_Y = (0.26, 0.31), (-0.37, -0.31)
@@ -337,9 +345,34 @@ class OpenLock(Task):
             "shackle_open": m["shackle"] >= SHACKLE_OPEN,
             "key_in": self.key_in(data),
             "cylinder_turned": m["cylinder"] >= CYLINDER_TURNED,
-            "not_forced": not self.forced(data),
         }
         return cond
+
+    def latched_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
+        """No mechanism joint beyond its range at any step (a blow that drove one through and
+        let it spring back still smashed the lock), and the pin held past its unlock depth
+        whenever the tab was under its stop (`pin_held`)."""
+        return {"never_forced": not self.forced(data), "pin_held": self._pin_held(data)}
+
+    def _pin_held(self, data: mujoco.MjData) -> bool:
+        """While the cylinder turns the tab under its stop (TAB_UNDER_STOP), the key's tip holds
+        the pin down past the unlock depth: a sudden turn that kicks a short key's pin down for
+        a few milliseconds and slips the tab under does not open the lock."""
+        turn, pin = data.qpos[self._joint["lock_cylinder"]], data.qpos[self._joint["lock_pin"]]
+        return not (TAB_UNDER_STOP[0] < turn < TAB_UNDER_STOP[1] and pin < UNLOCK_DEPTH - PIN_SLACK)
+
+    def watches(self, data: mujoco.MjData) -> bool:
+        """Every substep while the key is in the keyway or the cylinder off its rest: a turn
+        through the stop can take less than a control step."""
+        return bool(
+            data.qpos[self._joint["lock_cylinder"]] > 0.01 or self._key_contacts.touching(data) & self._mechanism
+        )
+
+    def watch(self, data: mujoco.MjData) -> None:
+        """The pin at every substep (the range check stays at the control rate: a cylinder
+        driven hard into its end stop overshoots it for a few milliseconds, a smash does not
+        need a substep to show)."""
+        self.latch("pin_held", self._pin_held(data))
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._key_contacts.touching(data) & (self._mechanism | {self._lock}):
