@@ -8,9 +8,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from stair_bench import values
 from stair_bench.demos.styles import STYLES
 from stair_bench.errors import ConfigError, StairBenchError
 from stair_bench.provenance import DEFAULT_THREADS
+from stair_bench.values import arg
 
 
 def _task_rows() -> list[dict[str, object]]:
@@ -132,14 +134,15 @@ def cmd_stats(args: argparse.Namespace) -> None:
 
     resample = None
     if args.resample is not None:
-        try:
-            r, lam = args.resample.split(",")
-            r, lam = int(r), float(lam)
-        except ValueError:
+        parts = args.resample.split(",")
+        if len(parts) != 2:
             raise ConfigError(
                 f"--resample takes 'r,lambda': a radius in frames and a weight (e.g. 10,4), got {args.resample!r}"
-            ) from None
-        resample = (r, lam)
+            )
+        resample = (
+            values.count(parts[0], "--resample's radius", minimum=0),
+            values.seconds(parts[1], "--resample's weight"),
+        )
     rows = [file_stats(path, resample) for path in args.files]
     if args.plot:
         from stair_bench.env import capture_range
@@ -245,8 +248,10 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", help="runs folder (default: runs)")
     p.add_argument("--data-dir", help="demo files go to DATA_DIR/<profile>/ (default: data, or OUT/data with --out)")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    p.add_argument("--seed", type=int, default=0, help="the run's seed (weights, sampling, noise)")
-    p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+    p.add_argument(
+        "--seed", type=arg(values.seed, "--seed"), default=0, help="the run's seed (weights, sampling, noise)"
+    )
+    p.add_argument("--threads", type=arg(values.count, "--threads"), default=DEFAULT_THREADS,
                    help="torch threads for training and for each rollout (part of the run: another count "
                    "trains another policy)")  # fmt: skip
 
@@ -379,11 +384,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("generate", help="write scripted demonstrations to DIR/<task>/<style>.h5")
     p.add_argument("--task", default="all", help="a task name, or 'all' (the six paper tasks)")
     p.add_argument("--style", required=True, help=", ".join(STYLES))
-    p.add_argument("--episodes", type=int, default=10, help="successful demos per task")
-    p.add_argument("--seed", type=int, default=0, help="demo i first tries env seed SEED + i")
+    p.add_argument("--episodes", type=arg(values.count, "--episodes"), default=10, help="successful demos per task")
+    p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0, help="demo i first tries env seed SEED + i")
     p.add_argument("--out", default="data", help="output folder DIR")
-    p.add_argument("--workers", type=int, default=1, help="processes (the result does not depend on it)")
-    p.add_argument("--image-size", type=int, default=128, help="rendered image side in pixels")
+    p.add_argument(
+        "--workers", type=arg(values.count, "--workers"), default=1, help="processes (the result does not depend on it)"
+    )
+    p.add_argument(
+        "--image-size",
+        type=arg(values.count, "--image-size", minimum=8),
+        default=128,
+        help="rendered image side in pixels",
+    )
     p.add_argument("--no-images", action="store_true", help="record states only (fast)")
     p.add_argument("--cameras", help="comma-separated cameras to record (default: all; e.g. primary)")
     p.set_defaults(func=cmd_generate)
@@ -398,13 +410,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="a run folder (or its checkpoint.pt), or scripted-fluent / scripted-deliberate: "
         "the demonstrator as a recovery reference row",
     )
-    p.add_argument("--trials", type=int, help="per task (default: the profile's)")
+    p.add_argument("--trials", type=arg(values.count, "--trials"), help="per task (default: the profile's)")
     p.add_argument("--device", default="auto")
     p.add_argument("--video", action="store_true", help="also write an mp4 per trial")
-    p.add_argument("--workers", type=int, default=1, help="processes sharing the trials")
-    p.add_argument("--threads", type=int, default=DEFAULT_THREADS,
+    p.add_argument("--workers", type=arg(values.count, "--workers"), default=1, help="processes sharing the trials")
+    p.add_argument("--threads", type=arg(values.count, "--threads"), default=DEFAULT_THREADS,
                    help="torch threads per rollout process (the trials depend on it)")  # fmt: skip
-    p.add_argument("--batch", type=int, default=1,
+    p.add_argument("--batch", type=arg(values.count, "--batch"), default=1,
                    help="envs each process steps side by side, one policy call for all (a trial is the same up "
                    "to float rounding)")  # fmt: skip
     p.add_argument(
@@ -434,7 +446,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("probe", help="open-loop checks of a trained run: chunk error; STAIR's use of its condition")
     p.add_argument("run", metavar="RUN", help="a trained run folder")
-    p.add_argument("--frames", type=int, default=48, help="frames per task, half from the alignment phase")
+    p.add_argument(
+        "--frames",
+        type=arg(values.count, "--frames"),
+        default=48,
+        help="frames per task, half from the alignment phase",
+    )
     p.add_argument("--data-dir", help="where the run's demos are, if not where it recorded them")
     p.add_argument("--demos", metavar="DIR", help="held-out demos instead (DIR/<task>/<data>.h5, from `generate`)")
     p.add_argument("--json", action="store_true")
@@ -462,12 +479,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("video", help="a recorded demo (FILE --demo i) or a short clip of a task scene")
     p.add_argument("paths", nargs="*", metavar="[FILE] OUT", help="a demo file written by `generate`, and the output")
-    p.add_argument("--demo", type=int, default=0, help="which demo of FILE")
+    p.add_argument("--demo", type=arg(values.count, "--demo", minimum=0), default=0, help="which demo of FILE")
     p.add_argument("--task")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seconds", type=float, default=3.0)
-    p.add_argument("--height", type=int, default=360)
-    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0)
+    p.add_argument("--seconds", type=arg(values.seconds, "--seconds"), default=3.0)
+    p.add_argument("--height", type=arg(values.count, "--height", minimum=8), default=360)
+    p.add_argument("--width", type=arg(values.count, "--width", minimum=8), default=640)
     p.add_argument(
         "--state",
         help="write one primary-camera frame (.png) of the start state ('start'), the solved state "
@@ -477,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("view", help="open a task scene in MuJoCo's interactive viewer")
     p.add_argument("--task", required=True)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0)
     p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("study", help="run a study file's cells into a ledger, merge ledgers, report from them")
@@ -491,7 +508,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--ledger", help="the ledger to resume and append to (default: OUT/ledger.jsonl)")
     q.add_argument("--executor", default="local", help="local (processes here) or ray (pip install -e '.[ray]')")
     q.add_argument("--address", help="with --executor ray: the cluster (ray.init(address=...)); default: a local one")
-    q.add_argument("--workers", type=int, default=1, help="cells at once (each runs the study's threads)")
+    q.add_argument(
+        "--workers",
+        type=arg(values.count, "--workers"),
+        default=1,
+        help="cells at once (each runs the study's threads)",
+    )
     q.add_argument("--only", metavar="PATTERN", help="only cells whose id matches this glob or contains it")
     q.add_argument("--dry-run", action="store_true", help="print the cells and their estimated cost; run nothing")
     q.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -508,12 +530,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="measure stepping, rendering and IK speed on this machine")
     p.add_argument("--task", default="lift_block")
-    p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--seconds", type=float, default=2.0, help="measuring time per figure")
+    p.add_argument("--image-size", type=arg(values.count, "--image-size", minimum=8), default=128)
+    p.add_argument("--seconds", type=arg(values.seconds, "--seconds"), default=2.0, help="measuring time per figure")
     p.add_argument("--quality", choices=("fast", "full"), default="fast", help="render meshes to measure")
     p.add_argument("--generation", action="store_true", help="measure demo generation (a paper task) instead")
-    p.add_argument("--workers", type=int, default=2, help="with --generation: processes to compare with one")
-    p.add_argument("--episodes", type=int, default=8, help="with --generation: demos per measurement")
+    p.add_argument(
+        "--workers",
+        type=arg(values.count, "--workers"),
+        default=2,
+        help="with --generation: processes to compare with one",
+    )
+    p.add_argument(
+        "--episodes", type=arg(values.count, "--episodes"), default=8, help="with --generation: demos per measurement"
+    )
     p.add_argument(
         "--policies",
         metavar="P,P",
@@ -526,15 +555,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="the cameras' pixel footprints of every paper task (or --task) at reset and at the hand-over, "
         "at --image-size (give 64 for the cpu profile's), over --seeds",
     )
-    p.add_argument("--seeds", type=int, default=20, help="with --cameras: seeds per task")
+    p.add_argument("--seeds", type=arg(values.count, "--seeds"), default=20, help="with --cameras: seeds per task")
     p.add_argument(
         "--against",
         metavar="TREE",
         help="with --policies: also measure another checkout of this project (e.g. a `git worktree` of an "
         "older commit), alternating, and print both with their ratio",
     )
-    p.add_argument("--repeats", type=int, default=3, help="with --against: measurements per side (the median)")
-    p.add_argument("--batch", type=int, default=8, help="with --against: envs this tree's rollouts step together")
+    p.add_argument(
+        "--repeats",
+        type=arg(values.count, "--repeats"),
+        default=3,
+        help="with --against: measurements per side (the median)",
+    )
+    p.add_argument(
+        "--batch",
+        type=arg(values.count, "--batch"),
+        default=8,
+        help="with --against: envs this tree's rollouts step together",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
     return parser

@@ -33,6 +33,7 @@ from stair_bench.geometry import POSE_SLOT, pose_slot
 from stair_bench.rendering import CameraRig
 from stair_bench.robot import ARM_SIDES, CAMERAS, CONTROL_HZ, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
 from stair_bench.tasks import Evaluation, Task, get_task
+from stair_bench.values import image_size
 
 ObsMode = Literal["rgb", "state", "rgb+state"]
 OBS_MODES = ("rgb", "state", "rgb+state")
@@ -53,12 +54,8 @@ INSTABILITY = {
 
 
 def _image_hw(size: int | tuple[int, int]) -> tuple[int, int]:
-    h, w = (size, size) if isinstance(size, int) else tuple(size)
-    if h < 8 or w < 8:
-        raise ConfigError(f"image size must be at least 8x8 pixels, got {h}x{w}")
-    if w > MAX_IMAGE_W or h > MAX_IMAGE_H:  # the offscreen framebuffer (robot.add_stage) bounds it
-        raise ConfigError(f"image size must be at most {MAX_IMAGE_W}x{MAX_IMAGE_H} pixels, got {h}x{w}")
-    return int(h), int(w)
+    # the offscreen framebuffer (robot.add_stage) bounds it
+    return image_size(size, 8, MAX_IMAGE_W, MAX_IMAGE_H)
 
 
 MAX_IMAGE_W, MAX_IMAGE_H = 1280, 720

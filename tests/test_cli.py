@@ -158,3 +158,43 @@ def test_gym_make_human_without_display_says_so(monkeypatch):
     env = gymnasium.make("StairBench/StackBowls-v0", obs_mode="state", render_mode="rgb_array_list")
     assert type(env).__name__ == "RenderCollection"  # gymnasium still wraps the list modes
     env.close()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["bench", "--seconds", "nan"], "--seconds must be a finite number"),
+        (["bench", "--seconds", "0"], "--seconds must be above 0"),
+        (["bench", "--cameras", "--seeds", "0"], "--seeds must be at least 1"),
+        (["video", "x.mp4", "--seconds", "inf"], "--seconds must be a finite number"),
+        (["video", "x.mp4", "--seed", "-1"], "--seed must be at least 0"),
+        (["generate", "--style", "fluent", "--episodes", "2.5"], "--episodes must be a whole number"),
+        (["generate", "--style", "fluent", "--seed", str(2**40)], "--seed must be below 2^32"),
+        (["eval", "runs/x", "--trials", "-3"], "--trials must be at least 1"),
+        (["stats", "x.h5", "--resample", "10,-4"], "--resample's weight must be above 0"),
+        (["run", "--policy", "baseline", "--tasks", "stack_bowls", "stack_bowls"], "names 'stack_bowls' twice"),
+    ],
+)
+def test_bad_numbers_and_lists_fail_in_one_line_before_any_work(argv, message, capsys):
+    """One validator per kind of value (`stair_bench.values`), shared by every command: NaN,
+    infinite, zero, negative, fractional or huge values and doubled names are refused up front."""
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own usage error
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and "Traceback" not in err
+
+
+def test_gym_make_validates_its_image_size_like_the_cli():
+    import re
+
+    import gymnasium as gym
+
+    import stair_bench  # noqa: F401  (registers the envs)
+    from stair_bench.errors import ConfigError
+
+    for size, message in (("big", "a number of pixels"), ((64, 64, 3), "one side or (height, width)"),
+                          (4, "at least 8x8"), (64.5, "whole number")):  # fmt: skip
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            gym.make("StairBench/StackBowls-v0", obs_mode="state", image_size=size)
