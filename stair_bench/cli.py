@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -75,9 +76,10 @@ def cmd_video(args: argparse.Namespace) -> None:
 
 
 def _tasks_arg(name: str) -> list[str]:
-    from stair_bench.tasks import get_task, paper_tasks
+    from stair_bench.tasks import paper_tasks
+    from stair_bench.tasks.registry import planned_task
 
-    return [t.name for t in paper_tasks()] if name == "all" else [get_task(name).name]
+    return [t.name for t in paper_tasks()] if name == "all" else [planned_task(name).name]
 
 
 def cmd_generate(args: argparse.Namespace) -> None:
@@ -592,6 +594,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except StairBenchError as e:
         print(f"stair-bench: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `stair-bench tasks --json | head`: the reader has what it wanted
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # so that the interpreter's final flush is silent too
+        return 0
     except OSError as e:
         if e.filename is None:  # not about a path the user gave: a real fault, keep its traceback
             raise

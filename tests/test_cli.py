@@ -198,3 +198,27 @@ def test_gym_make_validates_its_image_size_like_the_cli():
                           (4, "at least 8x8"), (64.5, "whole number")):  # fmt: skip
         with pytest.raises(ConfigError, match=re.escape(message)):
             gym.make("StairBench/StackBowls-v0", obs_mode="state", image_size=size)
+
+
+def test_a_closed_pipe_ends_a_command_quietly():
+    """`stair-bench tasks --json | head`: the reader stopped reading; no traceback, rc 0."""
+    proc = subprocess.run(
+        f"{sys.executable} -m stair_bench.cli tasks --json | head -c 10", shell=True, capture_output=True, text=True
+    )
+    assert proc.stdout.startswith("[") and proc.stderr == ""
+
+
+def test_a_task_without_a_scripted_plan_is_refused_up_front(tmp_path, capsys):
+    """lift_block (the reference task) has no plan, so no demonstrations: generate, run and the
+    library's generate refuse it in one line that lists the tasks that have one."""
+    from stair_bench.demos.generate import generate
+    from stair_bench.errors import ConfigError
+
+    for argv in (["generate", "--task", "lift_block", "--style", "fluent", "--out", str(tmp_path)],
+                 ["run", "--policy", "baseline", "--tasks", "lift_block", "--out", str(tmp_path)]):  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert "no scripted plan" in err and "stack_bowls" in err and "Traceback" not in err
+    with pytest.raises(ConfigError, match="no scripted plan"):
+        generate("lift_block", "fluent", 1, out=tmp_path, images=False, progress=False)
+    assert not any(tmp_path.iterdir())  # nothing written

@@ -134,7 +134,9 @@ def generate(
 
     from stair_bench.env import _image_hw
     from stair_bench.errors import ConfigError
+    from stair_bench.tasks.registry import planned_task
 
+    task = planned_task(task).name  # only a task with a scripted plan has demonstrations
     path = output_path(out, task, style)
     cameras = tuple(cameras)
     unknown = [c for c in cameras if c not in CAMERAS]

@@ -31,10 +31,13 @@ from stair_bench.provenance import DEFAULT_THREADS, check_threads, torch_threads
 
 
 def task_names(tasks: list[str] | None = None) -> list[str]:
-    from stair_bench.tasks import get_task, paper_tasks
+    from stair_bench.tasks import paper_tasks
+    from stair_bench.tasks.registry import planned_task
     from stair_bench.values import unique
 
-    return [t.name for t in paper_tasks()] if not tasks else unique([get_task(t).name for t in tasks], "--tasks")
+    if not tasks:
+        return [t.name for t in paper_tasks()]
+    return unique([planned_task(t).name for t in tasks], "--tasks")  # demos exist only where a plan does
 
 
 def train_row(

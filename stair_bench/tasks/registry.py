@@ -3,7 +3,7 @@ evaluator all read. A task joins it with the `@register` decorator in its own fi
 
 from __future__ import annotations
 
-from stair_bench.errors import StairBenchError, UnknownNameError
+from stair_bench.errors import ConfigError, StairBenchError, UnknownNameError
 from stair_bench.tasks.base import LEVELS, Task
 
 TASKS: dict[str, type[Task]] = {}
@@ -26,6 +26,22 @@ def get_task(name: str) -> type[Task]:
         if name in (cls.env_name, cls.env_id()):
             return cls
     raise UnknownNameError("task", name, TASKS)
+
+
+def planned_task(name: str) -> type[Task]:
+    """A task that has a scripted plan (a paper task), for what needs demonstrations: another
+    name, a reference task like lift_block included, fails naming only the tasks that have one."""
+    planned = [t.name for t in paper_tasks()]
+    try:
+        cls = get_task(name)
+    except UnknownNameError:
+        raise UnknownNameError("task", name, planned) from None  # the valid ones listed: those with a plan
+    if cls.name not in planned:
+        raise ConfigError(
+            f"task {cls.name!r} has no scripted plan, so no demonstrations to generate or train on; "
+            f"give one of: {', '.join(planned)}"
+        )
+    return cls
 
 
 def paper_tasks() -> list[type[Task]]:
