@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from stair_bench.harness.claims import claims, trials_needed
 
 
@@ -382,3 +384,22 @@ def test_the_recovery_drop_compares_the_tasks_both_rows_ran_at_both_offsets():
     (got,) = claims({}, _cells(rec))
     assert got["claim"].endswith("[on stack_bowls]")
     assert "deliberate 0.90 to 0.85, fluent 0.90 to 0.20" in got["a"] and got["verdict"] == "supported"
+
+
+def test_a_trial_whose_level_is_not_its_tasks_is_refused_and_a_torn_log_line_is_skipped(tmp_path):
+    """A results trial filed under another level would move a row's easy/middle/hard rates:
+    `check_results` refuses it by name. A run's log.jsonl cut mid-line (a kill) still plots."""
+    import json
+
+    from stair_bench.harness.report import check_results, plot_losses
+
+    run = tmp_path / "runs" / "a"
+    _results(run, "baseline", "fluent", {"stack_bowls": 3, "open_lock": 1}, 4)
+    res = json.loads((run / "results.json").read_text())
+    check_results(res)  # as written: fine
+    res["trials"][0]["level"] = "hard"  # stack_bowls is easy
+    with pytest.raises(TypeError, match="but stack_bowls is 'easy'"):
+        check_results(res)
+    (run / "log.jsonl").write_text('{"step": 10, "loss": 1.0}\n{"step": 20, "loss": 0.5}\n{"step": 30, "lo')
+    cells = {"state:baseline/fluent": {"runs": [str(run)], "policy": "baseline", "data": "fluent"}}
+    assert plot_losses(cells, tmp_path / "loss.png", "t") and (tmp_path / "loss.png").stat().st_size > 0

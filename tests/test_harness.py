@@ -470,7 +470,12 @@ def test_non_finite_demo_data_or_loss_stops_training_in_one_line(tmp_path, data_
     argv = ["train", "--policy", "bc", "--tasks", *TASKS, "--out", str(tmp_path / "runs"), "--device", "cpu"]
     assert main([*argv, "--data-dir", str(bad_dir)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "demo_0 has non-finite values in ['actions']" in err
+    assert err.count("\n") == 0 and "demo_0 has non-finite or impossible values" in err and "['actions']" in err
+    with h5py.File(bad_dir / "smoke" / "stack_bowls" / "fluent.h5", "a") as f:  # finite, but no joint goes there
+        f["data/demo_0/actions"][5, 3] = 1e30
+        f["data/demo_0"].attrs["checksums"] = json.dumps(array_checksums(f["data/demo_0"]))
+    assert main([*argv, "--data-dir", str(bad_dir)]) == 2
+    assert "impossible values (beyond 10.0 rad) in ['actions']" in capsys.readouterr().err
     from stair_bench.policy.models import BCPolicy
 
     monkeypatch.setattr(BCPolicy, "loss", lambda self, batch: self.head[0].weight.sum() * float("nan"))

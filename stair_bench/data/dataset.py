@@ -29,6 +29,9 @@ from stair_bench.data.schema import DatasetError
 from stair_bench.errors import ConfigError
 from stair_bench.geometry import POSE_SLOT
 
+#: [rad or m] larger than any joint target or position of the PiPER: a value beyond it is damage
+JOINT_LIMIT = 10.0
+
 
 class DemoDataset(torch.utils.data.Dataset):
     def __init__(
@@ -84,9 +87,11 @@ class DemoDataset(torch.utils.data.Dataset):
                         keep["obs/state"] = np.pad(state, ((0, 0), (0, width - state.shape[1])))
                     numeric = [k for k in ("actions", "obs/qpos", "obs/state") if k in keep]
                     bad = [k for k in numeric if not np.isfinite(keep[k]).all()]
+                    bad += [k for k in ("actions", "obs/qpos") if k not in bad and np.abs(keep[k]).max() > JOINT_LIMIT]
                     if bad:
                         raise ConfigError(
-                            f"{path}: {f.names[di]} has non-finite values in {bad}; the file is damaged: "
+                            f"{path}: {f.names[di]} has non-finite or impossible values (beyond {JOINT_LIMIT} rad) in "
+                            f"{bad}; the file is damaged: "
                             "regenerate it with `stair-bench generate`"
                         )
                     keep["key_weight"] = critical_window(d["key_moment"], key_window).astype(np.float32)

@@ -110,9 +110,18 @@ def check_results(res: Any) -> None:
             if value is None or not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
                 raise TypeError(f"{where}: {name!r} is {json.dumps(value)}, not a {kind.__name__}")
 
+    from stair_bench.errors import UnknownNameError
+    from stair_bench.tasks import get_task
+
     wrong(res, RUN_FIELDS, "the run")
     for i, t in enumerate(res["trials"]):
         wrong(t, TRIAL_FIELDS, f"trial {i}")
+        try:
+            level = get_task(t["task"]).level
+        except UnknownNameError:
+            raise TypeError(f"trial {i}: 'task' is {json.dumps(t['task'])}, not a task of this benchmark") from None
+        if t["level"] != level:  # a row's per-level rates count trials by this
+            raise TypeError(f"trial {i}: 'level' is {json.dumps(t['level'])}, but {t['task']} is {level!r}")
 
 
 def rate(trials: list[dict]) -> dict[str, Any]:
@@ -273,8 +282,14 @@ def plot_losses(cells: dict[str, dict], out: Path, title: str) -> bool:
             log = Path(run) / "log.jsonl"
             if not log.exists():
                 continue
-            rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-            rows = [r for r in rows if "loss" in r and math.isfinite(r["loss"])]
+            rows = []
+            for line in log.read_text(errors="replace").splitlines():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:  # a torn last line (a run killed mid-write): skipped
+                    continue
+            rows = [r for r in rows if isinstance(r, dict) and isinstance(r.get("loss"), (int, float))]
+            rows = [r for r in rows if math.isfinite(r["loss"]) and isinstance(r.get("step"), int)]
             if len(rows) < 2:
                 continue
             steps, loss = np.array([r["step"] for r in rows]), np.array([r["loss"] for r in rows])
