@@ -13,6 +13,7 @@ from stair_bench.cli import main
 from stair_bench.data.resample import ResampleConfig
 from stair_bench.demos.generate import MAX_ATTEMPTS, SEED_STRIDE, episode_seed
 from stair_bench.harness import train as train_mod
+from stair_bench.harness.checkpoint import save_checkpoint
 from stair_bench.harness.config import PROFILES
 from stair_bench.harness.data import Batches
 from stair_bench.harness.evaluate import eval_seeds
@@ -313,11 +314,27 @@ def test_a_checkpoint_of_another_model_version_fails_in_one_line(tmp_path, data_
     run = train_mod.train("bc", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     state["model"]["action_norm.mean"] = state["model"].pop("action_norm.norm.mean")  # an older layout
+    state.pop("sha256")  # as written before checkpoints carried a digest
     torch.save(state, run / "checkpoint.pt")
     capsys.readouterr()
     assert main(["eval", str(run), "--device", "cpu"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "do not fit this version's model" in err
+
+
+def test_a_bit_flipped_in_a_checkpoints_weights_fails_its_checksum(tmp_path, data_dir, capsys):
+    """A checkpoint carries the digest of everything in it, as demo files do of their arrays:
+    one flipped bit in one weight (a file torch still reads) is refused, not evaluated."""
+    run = train_mod.train("bc", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    assert main(["eval", str(run), "--device", "cpu", "--trials", "1"]) == 0
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    weight = next(v for v in state["model"].values() if v.dtype == torch.float32 and v.numel() > 10)
+    weight.view(-1)[3:4].view(torch.int32).bitwise_xor_(1 << 20)
+    torch.save(state, run / "checkpoint.pt")
+    capsys.readouterr()
+    assert main(["eval", str(run), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "do not match their checksum" in err
 
 
 def test_report_finds_the_data_of_runs_that_did_not_record_it(tmp_path, data_dir):
@@ -491,9 +508,9 @@ def test_a_checkpoint_resumed_on_another_device_or_incomplete_fails_in_one_line(
     state = torch.load(run / "checkpoint.pt", weights_only=False)
     for change, message in [({"noise_device": "cuda"}, "trained on cuda, resumed on cpu: resume with --device cuda"),
                             ({"noise": None}, "a checkpoint without ['noise'] cannot be resumed")]:  # fmt: skip
-        broken = {k: v for k, v in {**state, **change}.items() if v is not None}
+        broken = {k: v for k, v in {**state, **change}.items() if v is not None and k != "sha256"}
         broken["step"] = 10  # not finished: train resumes it
-        torch.save(broken, run / "checkpoint.pt")
+        save_checkpoint(run / "checkpoint.pt", broken)  # sealed anew: what is tested is its contents
         capsys.readouterr()
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()[-1]
