@@ -583,7 +583,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
+    try:
+        args, extra = parser.parse_known_args(argv)
+    except StairBenchError as e:  # a value a validator refused (`values.arg`)
+        print(f"stair-bench: error: {e}", file=sys.stderr)
+        return 2
     # `video FILE --demo i OUT.mp4`: argparse stops taking positionals at the first option.
     if args.command == "video" and extra and not any(e.startswith("-") for e in extra):
         args.paths += extra

@@ -3,18 +3,17 @@
 Each takes the raw value (a command-line string, or what a Python caller passed), returns it
 converted, and raises ConfigError naming the value, what is valid and what was given: a NaN
 number of seconds, a negative seed, a list of tasks that names one twice or an image size of
-"big" fail in one line, never as a hang or a traceback from deep inside. `arg` wraps one for
-argparse, which then prints the message as its own one-line usage error.
+"big" fail in one line, never as a hang or a traceback from deep inside. `arg` wraps one as an
+argparse `type` whose refusal the command prints as its one-line error.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from stair_bench.errors import ConfigError
+from stair_bench.errors import ConfigError, StairBenchError
 
 MAX_SEED = 2**32  # numpy's and torch's seeds
 
@@ -88,14 +87,19 @@ def unique(values: Sequence[str], what: str) -> list[str]:
     return seen
 
 
+class BadValue(StairBenchError):
+    """A command-line value a validator refused. Not a ValueError, so that argparse lets it
+    through rather than printing its usage: the command reports it as its one-line error."""
+
+
 def arg(check: Callable[..., Any], what: str, **kwargs: Any) -> Callable[[str], Any]:
-    """`check` as an argparse `type`: its ConfigError becomes argparse's own one-line error."""
+    """`check` as an argparse `type`: what it refuses reaches the command as one line."""
 
     def parse(text: str) -> Any:
         try:
             return check(text, what, **kwargs)
         except ConfigError as e:
-            raise argparse.ArgumentTypeError(str(e)) from None
+            raise BadValue(str(e)) from None
 
-    parse.__name__ = what  # argparse names the type in some messages
+    parse.__name__ = what
     return parse

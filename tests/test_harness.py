@@ -464,7 +464,7 @@ def test_eval_with_no_trials_fails_before_touching_results(tmp_path, data_dir, c
     (run / "results.json").write_text('{"kept": true}')
     for n in ("0", "-3"):
         assert main(["eval", str(run), "--trials", n, "--device", "cpu"]) == 2
-        assert "--trials and --workers must be >= 1" in capsys.readouterr().err
+        assert "--trials must be at least 1" in capsys.readouterr().err
     assert json.loads((run / "results.json").read_text()) == {"kept": True}
 
 

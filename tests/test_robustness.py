@@ -283,15 +283,15 @@ GEN = ["generate", "--task", TASK, "--style", "fluent", "--episodes", "1", "--no
     [
         (lambda t, f: [*GEN, "--out", str(f)], "Not a directory"),  # --out is a file
         (lambda t, f: [*GEN, "--out", "/proc/stairbench-test"], "No such file or directory"),
-        (lambda t, f: [*GEN, "--seed", "-1", "--out", str(t)], "--seed must be >= 0"),
-        (lambda t, f: [*GEN, "--seed", "99999999999999999999", "--out", str(t)], "--seed must be >= 0"),
+        (lambda t, f: [*GEN, "--seed", "-1", "--out", str(t)], "--seed must be at least 0"),
+        (lambda t, f: [*GEN, "--seed", "99999999999999999999", "--out", str(t)], "--seed must be below 2^32"),
         (lambda t, f: [*GEN[:-1], "--image-size", "100000", "--out", str(t)], "image size must be at most"),
         (lambda t, f: ["train", "--policy", "bc", "--profile", "smoke-state", "--device", "tpu", "--out", str(t)],
          "--device must be auto, cpu, cuda or cuda:N"),
         (lambda t, f: ["report", str(f)], "not a folder of runs"),
         (lambda t, f: ["report", str(f.parent), "--with", str(f)], "not a published-rows file"),
         (lambda t, f: ["report", str(f.parent), "--with", str(t / "rows.json")], "no such published-rows file"),
-        (lambda t, f: ["bench", "--generation", "--episodes", "0"], "--episodes and --workers must be >= 1"),
+        (lambda t, f: ["bench", "--generation", "--episodes", "0"], "--episodes must be at least 1"),
     ],
 )  # fmt: skip
 def test_a_mistake_is_one_line_naming_it(argv, message, tmp_path, afile, capsys):
