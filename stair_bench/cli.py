@@ -89,8 +89,6 @@ def cmd_generate(args: argparse.Namespace) -> None:
 
     get_style(args.style)
     tasks = _tasks_arg(args.task)
-    if args.episodes < 1 or args.workers < 1 or args.image_size < 16:
-        raise ConfigError("--episodes and --workers must be >= 1 and --image-size >= 16")
     load_piper_spec()  # a missing robot model fails here, before any folder or progress bar
     for task in tasks:
         path = generate(
@@ -143,7 +141,7 @@ def cmd_stats(args: argparse.Namespace) -> None:
             )
         resample = (
             values.count(parts[0], "--resample's radius", minimum=0),
-            values.seconds(parts[1], "--resample's weight"),
+            values.positive(parts[1], "--resample's weight"),
         )
     rows = [file_stats(path, resample) for path in args.files]
     if args.plot:
@@ -300,8 +298,6 @@ def cmd_bench(args: argparse.Namespace) -> None:
         from stair_bench.speed import format_side_by_side, side_by_side
 
         task = "coin_into_safe" if args.task == "lift_block" else args.task
-        if args.repeats < 1 or args.batch < 1:
-            raise ConfigError(f"--repeats and --batch must be at least 1, got {args.repeats} and {args.batch}")
         results = side_by_side(
             args.against, tuple(args.policies.split(",")), args.profile, task, args.repeats, batch=args.batch
         )
@@ -394,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--image-size",
-        type=arg(values.count, "--image-size", minimum=8),
+        type=arg(values.count, "--image-size", minimum=16),
         default=128,
         help="rendered image side in pixels",
     )
@@ -484,7 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demo", type=arg(values.count, "--demo", minimum=0), default=0, help="which demo of FILE")
     p.add_argument("--task")
     p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0)
-    p.add_argument("--seconds", type=arg(values.seconds, "--seconds"), default=3.0)
+    p.add_argument("--seconds", type=arg(values.positive, "--seconds"), default=3.0)
     p.add_argument("--height", type=arg(values.count, "--height", minimum=8), default=360)
     p.add_argument("--width", type=arg(values.count, "--width", minimum=8), default=640)
     p.add_argument(
@@ -533,7 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="measure stepping, rendering and IK speed on this machine")
     p.add_argument("--task", default="lift_block")
     p.add_argument("--image-size", type=arg(values.count, "--image-size", minimum=8), default=128)
-    p.add_argument("--seconds", type=arg(values.seconds, "--seconds"), default=2.0, help="measuring time per figure")
+    p.add_argument("--seconds", type=arg(values.positive, "--seconds"), default=2.0, help="measuring time per figure")
     p.add_argument("--quality", choices=("fast", "full"), default="fast", help="render meshes to measure")
     p.add_argument("--generation", action="store_true", help="measure demo generation (a paper task) instead")
     p.add_argument(
@@ -584,16 +580,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
-        args, extra = parser.parse_known_args(argv)
-    except StairBenchError as e:  # a value a validator refused (`values.arg`)
-        print(f"stair-bench: error: {e}", file=sys.stderr)
-        return 2
-    # `video FILE --demo i OUT.mp4`: argparse stops taking positionals at the first option.
-    if args.command == "video" and extra and not any(e.startswith("-") for e in extra):
-        args.paths += extra
-    elif extra:
-        parser.error(f"unrecognized arguments: {' '.join(extra)}")
-    try:
+        args, extra = parser.parse_known_args(argv)  # a value a validator refuses raises here (`values.arg`)
+        # `video FILE --demo i OUT.mp4`: argparse stops taking positionals at the first option.
+        if args.command == "video" and extra and not any(e.startswith("-") for e in extra):
+            args.paths += extra
+        elif extra:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
         args.func(args)
     except StairBenchError as e:
         print(f"stair-bench: error: {e}", file=sys.stderr)

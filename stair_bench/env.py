@@ -33,6 +33,7 @@ from stair_bench.geometry import POSE_SLOT, pose_slot
 from stair_bench.rendering import CameraRig
 from stair_bench.robot import ARM_SIDES, CAMERAS, CONTROL_HZ, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
 from stair_bench.tasks import Evaluation, Task, get_task
+from stair_bench.tasks.base import INSTABILITY
 from stair_bench.values import image_size
 
 ObsMode = Literal["rgb", "state", "rgb+state"]
@@ -45,12 +46,6 @@ NO_DISPLAY = (
     "Use render_mode='rgb_array' or `stair-bench video` to record a clip instead."
 )
 ACTION_DIM = 14
-# MuJoCo's warnings that mean the simulation blew up (it resets mjData when they fire)
-INSTABILITY = {
-    int(mujoco.mjtWarning.mjWARN_BADQPOS): "bad qpos (NaN, Inf or huge position)",
-    int(mujoco.mjtWarning.mjWARN_BADQVEL): "bad qvel (NaN, Inf or huge velocity)",
-    int(mujoco.mjtWarning.mjWARN_BADQACC): "bad qacc (NaN, Inf or huge acceleration)",
-}
 
 
 def _image_hw(size: int | tuple[int, int]) -> tuple[int, int]:

@@ -104,9 +104,9 @@ print(json.dumps(out))
 """
 
 
-def measure(tree: Path, settings: dict, env: dict[str, str] | None = None) -> dict[str, float]:
+def measure(tree: Path, settings: dict) -> dict[str, float]:
     """One measurement of `settings` with the code of `tree` (a checkout's root)."""
-    environ = {**os.environ, **(env or {}), "PYTHONPATH": str(tree)}
+    environ = {**os.environ, "PYTHONPATH": str(tree)}
     threads = str(settings["threads"])
     environ.update({"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "OPENBLAS_NUM_THREADS": threads})
     proc = subprocess.run(

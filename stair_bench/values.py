@@ -28,8 +28,8 @@ def _number(value: Any, what: str) -> float:
     return x
 
 
-def seconds(value: Any, what: str = "seconds") -> float:
-    """A duration: finite and above zero."""
+def positive(value: Any, what: str = "value") -> float:
+    """A finite number above zero (a duration, a weight)."""
     x = _number(value, what)
     if x <= 0:
         raise ConfigError(f"{what} must be above 0, got {value!r}")

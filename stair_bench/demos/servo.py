@@ -129,12 +129,14 @@ class TcpServo:
         dr *= min(1.0, lim_r / max(np.linalg.norm(dr), 1e-12))
         self.correction[side] = (dp, dr)
 
-    def _set_ik_target(self, side: str, pose: np.ndarray, correct: bool) -> None:
+    def _set_ik_target(self, side: str, pose: np.ndarray, correct: bool, ik: DualArmIK | None = None) -> None:
+        """`pose` as the target of `ik` (default: the servo's own), with the servo-lag correction."""
+        ik = self.ik if ik is None else ik
         if correct:
             dp, dr = self.correction[side]
-            self.ik.set_target(side, pose[:3, 3] + dp, Rotation.from_rotvec(dr).as_matrix() @ pose[:3, :3])
+            ik.set_target(side, pose[:3, 3] + dp, Rotation.from_rotvec(dr).as_matrix() @ pose[:3, :3])
         else:
-            self.ik.set_target(side, pose[:3, 3], pose[:3, :3])
+            ik.set_target(side, pose[:3, 3], pose[:3, :3])
 
     def sync(self) -> None:
         """Adopt the env's current actuator targets as the commanded state."""
@@ -175,7 +177,7 @@ class TcpServo:
                 s = s * s * s * (10 - 15 * s + 6 * s * s)
             elif smooth:
                 s = s * s * (3 - 2 * s)
-            previous = self._joints.copy()
+            previous = self._joints.copy() if nominal else None  # what a label's velocity lead starts from
             fast = set()
             for side, goal in targets.items():
                 pose = np.eye(4)
@@ -237,14 +239,10 @@ class TcpServo:
                 self._nominal[side] = pose
             else:
                 pose = self.commanded[side]
-            if correct:
-                dp, dr = self.correction[side]
-                ik.set_target(side, pose[:3, 3] + dp, Rotation.from_rotvec(dr).as_matrix() @ pose[:3, :3])
-            else:
-                ik.set_target(side, pose[:3, 3], pose[:3, :3])
+            self._set_ik_target(side, pose, correct, ik)
         for _ in range(10):
             joints = ik.step()
-        for side in [s for s in moves if s not in (self.nominal_targets or {})]:
+        for side in [name for name in moves if name not in (self.nominal_targets or {})]:
             if _close(self.commanded[side], self._nominal[side]):  # back on the plan: labels are executed again
                 del moves[side], self._nominal[side]
         last = previous if self._label_joints is None else self._label_joints

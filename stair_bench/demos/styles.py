@@ -199,7 +199,7 @@ class StyledEpisode:
     def _held(self, seg: Segment) -> tuple[np.ndarray, np.ndarray]:
         """The held object's world pose now, and the TCP's pose in its frame."""
         if self.data is None:
-            raise ValueError("deliberate_human needs the simulation it runs in: style.episode(rng, data)")
+            raise ValueError(f"{self.style.name} needs the simulation it runs in: style.episode(rng, data)")
         grip = seg.track if seg.track is not None else seg.insertion.grip
         return body_pose(self.data, self.data.model.body(grip.body).id), grip.tcp_in_object
 
@@ -289,14 +289,12 @@ class StyledEpisode:
         object: its goal moved across the approach (not along it) to where the object is now,
         and turned as it is now. Read from the object, not the TCP, since the approach tracks
         the object (a grasp that shifted in the carry would otherwise be a move)."""
-        if self.data is None:
-            raise ValueError("an offset episode needs the simulation it runs in: style.episode(rng, data)")
-        grip, approach = seg.track, seg.insertion.approach
-        goal = target @ np.linalg.inv(grip.tcp_in_object)
-        now = body_pose(self.data, self.data.model.body(grip.body).id)
+        approach = seg.insertion.approach
+        now, tcp_in_object = self._held(seg)
+        goal = target @ np.linalg.inv(tcp_in_object)
         across = now[:3, 3] - goal[:3, 3]
         now[:3, 3] = goal[:3, 3] + across - (across @ approach) * approach
-        return now @ grip.tcp_in_object
+        return now @ tcp_in_object
 
     def _approach(self, seg: Segment) -> Iterator[Segment]:
         """Stop `hover` further out and look; come in slowly, stopping once on the way. After

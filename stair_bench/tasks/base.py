@@ -35,12 +35,13 @@ REST_LINEAR, REST_ANGULAR = 0.02, 0.5
 DEEPEST_CONTACT = 0.003
 #: How far below the table top [m] an object's origin may sit and still be on the table.
 TABLE_MARGIN = 0.02
-#: MuJoCo's warnings that say the simulation blew up (it resets mjData when they fire).
-INSTABILITY_WARNINGS = (
-    int(mujoco.mjtWarning.mjWARN_BADQPOS),
-    int(mujoco.mjtWarning.mjWARN_BADQVEL),
-    int(mujoco.mjtWarning.mjWARN_BADQACC),
-)
+#: MuJoCo's warnings that say the simulation blew up (it resets mjData when they fire): the
+#: success path and the env's physics error both read them
+INSTABILITY = {
+    int(mujoco.mjtWarning.mjWARN_BADQPOS): "bad qpos (NaN, Inf or huge position)",
+    int(mujoco.mjtWarning.mjWARN_BADQVEL): "bad qvel (NaN, Inf or huge velocity)",
+    int(mujoco.mjtWarning.mjWARN_BADQACC): "bad qacc (NaN, Inf or huge acceleration)",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,8 +130,6 @@ class Task(abc.ABC):
         self._object_pos = np.array([a + np.arange(3) for a in self.qpos_adr.values()], dtype=int).reshape(-1)
         self._origin = model.qpos0[self._object_pos].tolist()
         self._goal_geoms = np.flatnonzero(np.isin(model.geom_bodyid, self._rest_bodies))
-        from stair_bench.robot import load_platform
-
         platform = load_platform()
         sx, sy, _ = platform.table_size
         cx = platform.table_center_x
@@ -206,7 +205,7 @@ class Task(abc.ABC):
         (MuJoCo resets a blown-up state to the model's origin pose), its objects placed off
         their model origin, and no part of the goal (`resting`) sunk deeper than DEEPEST_CONTACT
         into anything (a stand knocked to the floor may land hard: not the goal's concern)."""
-        if any(data.warning[i].number for i in INSTABILITY_WARNINGS):
+        if any(data.warning[i].number for i in INSTABILITY):
             return False
         if not (math.isfinite(float(data.qpos.sum())) and math.isfinite(float(data.qvel.sum()))):
             return False  # a NaN or an infinity anywhere makes its sum one
