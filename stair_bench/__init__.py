@@ -6,15 +6,9 @@ Importing the package registers every task as a gymnasium env "StairBench/<Name>
 
 from __future__ import annotations
 
-import os
-
-# MuJoCo picks its GL backend when it is first imported: default to EGL where there is no
-# display, so offscreen rendering works on headless machines without extra set-up.
-if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
 import gymnasium
 
+from stair_bench import gl_backend  # noqa: F401 (first: it sets MUJOCO_GL before anything imports mujoco)
 from stair_bench.errors import StairBenchError
 from stair_bench.tasks import TASKS, get_task
 

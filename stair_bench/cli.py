@@ -119,6 +119,11 @@ def cmd_export(args: argparse.Namespace) -> None:
             files.append(item)
         else:
             raise ConfigError(f"{item}: no such file or folder")
+    seen: dict[Path, Path] = {}
+    for path in files:  # the same demo file twice would export every demo in it twice
+        first = seen.setdefault(path.resolve(), path)
+        if first is not path:
+            raise ConfigError(f"{path} is given twice (also as {first}); give each demo file or folder once")
     from stair_bench.data.reader import DemoFile
 
     for path in files:  # every input opens and passes its checksums before the output folder exists
@@ -294,12 +299,17 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
         task = "stack_bowls" if args.task == "lift_block" else args.task
         results = bench_generation(task=task, image_size=args.image_size, episodes=args.episodes, workers=args.workers)
-    elif args.policies and args.against:
+    elif args.against:
         from stair_bench.speed import format_side_by_side, side_by_side
+        from stair_bench.tasks import paper_tasks
 
+        if not (args.policies or args.env):
+            raise ConfigError("--against measures --policies P,P or --env (or both): give one")
         task = "coin_into_safe" if args.task == "lift_block" else args.task
+        policies = tuple(args.policies.split(",")) if args.policies else ()
+        env_tasks = (*(t.name for t in paper_tasks()), "lift_block") if args.env else ()
         results = side_by_side(
-            args.against, tuple(args.policies.split(",")), args.profile, task, args.repeats, batch=args.batch
+            args.against, policies, args.profile, task, args.repeats, batch=args.batch, env_tasks=env_tasks
         )
         print(json.dumps(results, indent=2) if args.json else format_side_by_side(results))
         return
@@ -571,6 +581,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=arg(values.count, "--batch"),
         default=8,
         help="with --against: envs this tree's rollouts step together",
+    )
+    p.add_argument(
+        "--env",
+        action="store_true",
+        help="with --against: also env.step's overhead ratio (against raw mj_step) on every task, side by side",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)

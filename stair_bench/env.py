@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator, Mapping
 from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
@@ -29,7 +30,7 @@ import mujoco
 import numpy as np
 
 from stair_bench.errors import ConfigError, DisplayError, ShapeError, StairBenchError
-from stair_bench.geometry import POSE_SLOT, pose_slot
+from stair_bench.geometry import POSE_SLOT
 from stair_bench.rendering import CameraRig
 from stair_bench.robot import ARM_SIDES, CAMERAS, CONTROL_HZ, GRIPPER_INDEX, DualArm, RenderQuality, build_platform_spec
 from stair_bench.tasks import Evaluation, Task, get_task
@@ -38,6 +39,8 @@ from stair_bench.values import image_size
 
 ObsMode = Literal["rgb", "state", "rgb+state"]
 OBS_MODES = ("rgb", "state", "rgb+state")
+#: What a step's lazily read conditions save of its state: everything mj_step integrates.
+SNAPSHOT = mujoco.mjtState.mjSTATE_INTEGRATION
 STATE_SLOT = POSE_SLOT  # position (3) + a rotation's first two columns (6)
 #: where a row-major 3x3 matrix (MuJoCo's xmat) keeps its first two columns, in pose_slot's order
 ROT6D = np.array([0, 3, 6, 1, 4, 7])
@@ -138,6 +141,9 @@ class StairBenchEnv(gym.Env):
         self._tcp_sites = np.array([self.robot.tcp_site[s] for s in ARM_SIDES])
         self._object_ids = np.array(list(self.task.body_id.values()), dtype=int)
         self._n_slots = len(self.state_layout)
+        self._warnings = self.data.warning.number  # a view of MuJoCo's warning counters
+        self._primed = b""  # the state whose first half-step (mj_step1) has run: see _advance
+        self._scratch: mujoco.MjData | None = None  # where lazily read step conditions are worked out
 
         self.action_space = gym.spaces.Box(
             self.robot.ctrl_low.astype(np.float32), self.robot.ctrl_high.astype(np.float32), dtype=np.float32
@@ -173,6 +179,7 @@ class StairBenchEnv(gym.Env):
             mujoco.mj_step(self.model, self.data, nstep=settle)
             self.data.time = 0.0
             mujoco.mj_forward(self.model, self.data)
+        self._primed = self._state_key()
         evaluation = self.task.evaluate(self.data)
         return self._observation(), self._info(evaluation)
 
@@ -187,27 +194,18 @@ class StairBenchEnv(gym.Env):
             raise ShapeError(f"Action contains NaN or infinite values: {action}")
         # Out-of-range targets are clipped to the actuators' ranges, as the hardware does.
         self.data.ctrl[self._act] = np.minimum(np.maximum(action, self.robot.ctrl_low), self.robot.ctrl_high)
-        if self.task.watches(self.data):  # a transient could defeat a mechanism: check each substep
-            for _ in range(self.substeps):
-                mujoco.mj_step(self.model, self.data)
-                self.task.watch(self.data)
-        else:
-            mujoco.mj_step(self.model, self.data, nstep=self.substeps)
-        # mj_step leaves positions and contacts from before its last integration: recompute
-        # them, so images, success and the task's tests all see the state that qpos holds.
-        # Positions (kinematics, contacts) and velocities are all they read; the acceleration
-        # stage (the constraint solver) would be thrown away by the next mj_step, which redoes
-        # it, so it is skipped: trajectories are bit-identical to a full mj_forward here.
-        mujoco.mj_fwdPosition(self.model, self.data)
-        mujoco.mj_fwdVelocity(self.model, self.data)
-        if self.physics_error is None and any(self.data.warning[i].number for i in INSTABILITY):
-            self.physics_error = "; ".join(n for i, n in INSTABILITY.items() if self.data.warning[i].number)
+        self._advance()
+        if self.physics_error is None and any(self._warnings[i] for i in INSTABILITY):
+            self.physics_error = "; ".join(n for i, n in INSTABILITY.items() if self._warnings[i])
         if self.physics_error is not None:  # a failure, whatever the reset state looks like
             evaluation = Evaluation(False, {"physics_ok": False})
             info = {**self._info(evaluation), "physics_error": self.physics_error}
             return self._observation(), 0.0, True, False, info
-        evaluation = self.task.evaluate(self.data)
-        terminated = evaluation.success and self.terminate_on_success
+        # the success alone stops at the first failing condition; the named conditions are
+        # worked out from a copy of this state if and when info["conditions"] is read
+        success = self.task.succeeds(self.data)
+        evaluation = Evaluation(success, StepConditions(self))
+        terminated = success and self.terminate_on_success
         if self.render_mode == "human":
             self.render()
         return self._observation(), float(evaluation.success), terminated, False, self._info(evaluation)
@@ -232,6 +230,51 @@ class StairBenchEnv(gym.Env):
             self._viewer.close()
             self._viewer = None
 
+    # --- stepping --------------------------------------------------------------------------
+    def _advance(self) -> None:
+        """One control step of physics, `substeps` mj_steps, ending with `mj_step1` of the new
+        state: its positions, contacts and velocities, which the observation, the success
+        tests and the next step's first mj_step all need. So the next step starts at
+        `mj_step2` (actuation, the constraint solver, integration) and no stage runs twice:
+        the trajectory is bit-identical to plain mj_steps, one forward pass cheaper per
+        control step. A state changed from outside since then (a restored hand-over, a
+        constructed state) is told by its qpos and qvel, and starts with a full mj_step."""
+        model, data = self.model, self.data
+        if self._primed == self._state_key():
+            mujoco.mj_step2(model, data)
+        else:
+            mujoco.mj_step(model, data)
+        if self.task.watches(data):  # a transient could defeat a mechanism: check each substep
+            self.task.watch(data)
+            for _ in range(self.substeps - 1):
+                mujoco.mj_step(model, data)
+                self.task.watch(data)
+        else:
+            mujoco.mj_step(model, data, nstep=self.substeps - 1)
+        mujoco.mj_step1(model, data)
+        self._primed = self._state_key()
+
+    def _state_key(self) -> bytes:
+        data = self.data
+        key = data.qpos.tobytes() + data.qvel.tobytes()
+        if self.model.nmocap:
+            key += data.mocap_pos.tobytes() + data.mocap_quat.tobytes()
+        return key
+
+    def conditions_at(self, state: np.ndarray, latched: dict[str, bool]) -> dict[str, bool]:
+        """The task's named conditions of a state saved with `mj_getState(SNAPSHOT)`, given the
+        episode's latch record at that state: worked out on a scratch copy of the data, so the
+        live episode is not touched."""
+        if self._scratch is None:
+            self._scratch = mujoco.MjData(self.model)
+        scratch = self._scratch
+        mujoco.mj_setState(self.model, scratch, state, SNAPSHOT)
+        mujoco.mj_fwdPosition(self.model, scratch)
+        mujoco.mj_fwdVelocity(self.model, scratch)
+        if not self.task.sound(scratch):
+            return {"physics_ok": False}
+        return self.task.verdict(scratch, latched).conditions
+
     # --- helpers -------------------------------------------------------------------------------
     def render_camera(self, camera: str, segmentation: bool = False) -> np.ndarray:
         """One policy camera at the observation size (lazily creates the renderer)."""
@@ -255,7 +298,8 @@ class StairBenchEnv(gym.Env):
         poses[n_sites:-1, :3] = data.xpos[self._object_ids]
         poses[n_sites:-1, 3:] = data.xmat[self._object_ids][:, ROT6D]
         target = self.task.target_pose(data)
-        poses[-1] = pose_slot(target[:3, :3], target[:3, 3])
+        poses[-1, :3] = target[:3, 3]
+        poses[-1, 3:] = target[:3, :2].T.reshape(-1)  # pose_slot's order: the first column, then the second
         if self.task.scalar_names:
             out[-1, : len(self.task.scalar_names)] = self.task.state_scalars(data)
         return out.reshape(-1).astype(np.float32)
@@ -282,6 +326,44 @@ class StairBenchEnv(gym.Env):
             "tcp_pos": self.data.site_xpos[self._tcp_sites].copy(),
             "object_poses": self.task.object_poses(self.data),
         }
+
+
+class StepConditions(Mapping):
+    """`info["conditions"]` of one step: the task's named success conditions, worked out
+    when first read. A control step needs only the success, which stops at the first
+    condition that fails (`Task.succeeds`); this mapping saves the step's state (a few array
+    copies) and the episode's latch record, so a read after the env has moved on, or from a
+    vector env's collected infos, still describes the step it came from. Pickles and copies
+    as a plain dict."""
+
+    __slots__ = ("_conditions", "_env", "_latched", "_state")
+
+    def __init__(self, env: StairBenchEnv) -> None:
+        self._env = env
+        self._state = np.empty(mujoco.mj_stateSize(env.model, SNAPSHOT))
+        mujoco.mj_getState(env.model, env.data, self._state, SNAPSHOT)
+        self._latched = env.task.latches()
+        self._conditions: dict[str, bool] | None = None
+
+    def _worked_out(self) -> dict[str, bool]:
+        if self._conditions is None:
+            self._conditions = self._env.conditions_at(self._state, self._latched)
+        return self._conditions
+
+    def __getitem__(self, name: str) -> bool:
+        return self._worked_out()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._worked_out())
+
+    def __len__(self) -> int:
+        return len(self._worked_out())
+
+    def __repr__(self) -> str:
+        return repr(self._worked_out())
+
+    def __reduce__(self):
+        return dict, (self._worked_out(),)
 
 
 def launch_viewer(model: mujoco.MjModel, data: mujoco.MjData):

@@ -38,6 +38,20 @@ def z_angle(data: mujoco.MjData, body_a: int, body_b: int) -> float:
     return math.acos(min(1.0, max(-1.0, dot)))
 
 
+def axial_radial(data: mujoco.MjData, frame: int, body: int, offset: float = 0.0) -> tuple[float, float]:
+    """Where `body`'s origin lies in the cylindrical frame of `frame` body's z axis, from
+    the point `offset` up that axis from `frame`'s origin: its height along the axis and its
+    distance from it [m]. Plain floats: placement tests ask it first, every control step, and
+    fail on it in most states before any matrix is built."""
+    m = data.xmat[frame].tolist()
+    fx, fy, fz = data.xpos[frame].tolist()
+    bx, by, bz = data.xpos[body].tolist()
+    zx, zy, zz = m[2], m[5], m[8]
+    dx, dy, dz = bx - fx - zx * offset, by - fy - zy * offset, bz - fz - zz * offset
+    axial = zx * dx + zy * dy + zz * dz
+    return axial, math.sqrt(max(dx * dx + dy * dy + dz * dz - axial * axial, 0.0))
+
+
 def matrix_quat(rot: np.ndarray) -> np.ndarray:
     """(w, x, y, z) quaternion of a 3x3 rotation matrix."""
     q = np.zeros(4)

@@ -6,10 +6,12 @@ STAIR_BENCH_CACHE to move it (CI and tests point it at a temporary folder).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pathlib
+import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 
 def cache_dir() -> pathlib.Path:
@@ -72,3 +74,32 @@ def atomic_write(path: pathlib.Path, write: Callable[[pathlib.Path], None]) -> N
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def staged_folder(out: pathlib.Path) -> Iterator[pathlib.Path]:
+    """Build a folder of outputs (a report, a dataset) in a hidden temporary sibling of `out`,
+    then put it in `out`'s place whole: a reader sees the old folder or the new one, never a
+    mix, and two writers of one `out` leave one of their folders, complete. Raised inside the
+    block, nothing is published and the temporary folder is removed. The caller decides first
+    whether `out` may be replaced."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        yield tmp
+        tmp.chmod(0o777 & ~_UMASK)  # mkdtemp's 0700 would stay on the published folder
+        for _ in range(8):  # another writer may publish between the two renames: replace theirs
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            with contextlib.suppress(FileNotFoundError):
+                out.rename(old)
+            try:
+                tmp.rename(out)
+                break
+            except OSError:  # `out` reappeared (non-empty) in between
+                continue
+            finally:
+                shutil.rmtree(old, ignore_errors=True)
+        else:
+            raise OSError(f"could not publish {out}: another writer kept replacing it")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -195,7 +195,7 @@ def _checksum(arrays) -> str:
 
 
 def _load(path: pathlib.Path) -> LeanArm:
-    with np.load(path) as z:
+    with np.load(path, allow_pickle=False) as z:
         if "checksum" not in z.files or str(z["checksum"]) != _checksum({k: z[k] for k in z.files}):
             raise ValueError(f"{path}: its content does not match its checksum")
         names = sorted({k.split("/")[1] for k in z.files if k.startswith("link/")})
@@ -227,7 +227,7 @@ def lean_arm(full_spec: mujoco.MjSpec, model_id: str, faces_per_link: int = FACE
     if path.is_file():
         try:
             return _load(path)
-        except (OSError, ValueError, KeyError):  # damaged or altered: rebuilt, never trusted
+        except Exception:
             with contextlib.suppress(OSError):
                 path.unlink()
     lean = build_lean_arm(full_spec.copy().compile(), faces_per_link)

@@ -24,6 +24,13 @@ class CameraRig:
                 f"image size {height}x{width} exceeds the offscreen buffer "
                 f"{model.vis.global_.offheight}x{model.vis.global_.offwidth}"
             )
+        from stair_bench import gl_backend
+
+        if gl_backend.BAD is not None:
+            raise StairBenchError(
+                f"MUJOCO_GL={gl_backend.BAD!r} is not a GL backend MuJoCo knows; set MUJOCO_GL=egl "
+                "(or osmesa, glfw), or run without images (--no-images, obs_mode='state')"
+            )
         try:
             self.renderer = mujoco.Renderer(model, height, width)
         except Exception as e:  # GL context creation fails in many backend-specific ways

@@ -27,6 +27,35 @@ import json, sys, tempfile, time
 import torch
 cfg = json.loads(sys.argv[1])
 torch.set_num_threads(cfg["threads"])
+if cfg.get("env_tasks"):  # env.step against raw mj_step of the same scene, as `bench` measures it
+    import statistics
+    import mujoco
+    import numpy as np
+    import stair_bench
+    from stair_bench.env import StairBenchEnv
+    def rate(fn, seconds):
+        for _ in range(3):
+            fn()
+        n, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            fn()
+            n += 1
+        return n / (time.perf_counter() - start)
+    out = {}
+    for name in cfg["env_tasks"]:
+        env = StairBenchEnv(name, obs_mode="state")
+        hold = env.robot.home_ctrl.astype(np.float32)
+        ratios = []
+        for _ in range(3):  # interleaved: the two rates see the same machine
+            env.reset(seed=0)
+            raw = rate(lambda: mujoco.mj_step(env.model, env.data), cfg["seconds"])
+            env.reset(seed=0)
+            ratios.append(rate(lambda: env.step(hold), cfg["seconds"]) * env.substeps / raw)
+        out[f"{name}/env_overhead_ratio"] = statistics.median(ratios)
+        env.close()
+    out["code"] = stair_bench.__file__
+    print(json.dumps(out))
+    sys.exit(0)
 from stair_bench.demos.generate import generate
 from stair_bench.harness import setup
 from stair_bench.harness.config import get_profile
@@ -129,28 +158,36 @@ def side_by_side(
     trials: int = 8,
     train_steps: int = 10,
     rollout_steps: int = 120,
+    env_tasks: tuple[str, ...] = (),
+    env_seconds: float = 0.5,
     progress: bool = True,
 ) -> dict[str, dict[str, float]]:
     """Median figures of this tree and of `reference` (another checkout's root), measured
     in alternation, `repeats` times each: {"<policy>/<figure>": {"reference", "this", "ratio"}}.
-    The reference's rollouts run one env at a time where it has no batched rollouts."""
+    The reference's rollouts run one env at a time where it has no batched rollouts. With
+    `env_tasks`, also each task's env.step overhead ratio ("<task>/env_overhead_ratio":
+    env steps/s x substeps over raw mj_steps/s, the median of three interleaved pairs)."""
     ref = Path(reference).resolve()
     if not (ref / "stair_bench" / "__init__.py").is_file():
         raise ConfigError(f"{reference}: not a checkout of this project (no stair_bench/ package there)")
     this = Path(__file__).resolve().parent.parent
     figures: dict[str, dict[str, list[float]]] = {}
-    for policy in policies:
-        settings = {"policy": policy, "profile": profile, "task": task, "threads": threads, "batch": batch,
-                    "trials": trials, "train_steps": train_steps, "rollout_steps": rollout_steps}  # fmt: skip
+    jobs = [(policy, {"policy": policy, "profile": profile, "task": task, "threads": threads, "batch": batch,
+                      "trials": trials, "train_steps": train_steps, "rollout_steps": rollout_steps})
+            for policy in policies]  # fmt: skip
+    if env_tasks:
+        jobs.append(("", {"threads": threads, "env_tasks": list(env_tasks), "seconds": env_seconds}))
+    for policy, settings in jobs:
         for r in range(repeats):
             for side, tree in (("reference", ref), ("this", this)):
                 if progress:
-                    print(f"  {policy}: {side} {r + 1}/{repeats}", file=sys.stderr, flush=True)
+                    print(f"  {policy or 'env.step'}: {side} {r + 1}/{repeats}", file=sys.stderr, flush=True)
                 figs = measure(tree, settings)
                 if Path(figs.pop("code")).resolve().parent.parent != tree:
                     raise ConfigError(f"measuring {tree} imported stair_bench from elsewhere; is it installed there?")
                 for key, value in figs.items():
-                    figures.setdefault(f"{policy}/{key}", {}).setdefault(side, []).append(float(value))
+                    name = f"{policy}/{key}" if policy else key
+                    figures.setdefault(name, {}).setdefault(side, []).append(float(value))
     out: dict[str, dict[str, float]] = {}
     for key, sides in figures.items():
         med = {side: statistics.median(v) for side, v in sides.items()}
@@ -164,5 +201,6 @@ def format_side_by_side(results: dict[str, dict[str, float]]) -> str:
         if key.endswith("/rollout_batch"):  # not a speed: how many envs each side stepped together
             lines.append(f"{key:42s} {v['reference']:10.0f} {v['this']:10.0f}")
             continue
-        lines.append(f"{key:42s} {v['reference']:10.1f} {v['this']:10.1f} {v['ratio']:6.2f}x")
+        digits = 3 if key.endswith("_ratio") else 1
+        lines.append(f"{key:42s} {v['reference']:10.{digits}f} {v['this']:10.{digits}f} {v['ratio']:6.2f}x")
     return "\n".join(lines)

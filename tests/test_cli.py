@@ -107,6 +107,11 @@ def test_bench_against_another_tree_measures_both_in_alternation(tmp_path, capsy
     assert figs["rollout_env_steps_per_s"] > 0 and figs["rollout_env_step_ms"] > 0
     assert main(["bench", "--policies", "baseline", "--against", str(tmp_path)]) == 2
     assert "not a checkout of this project" in capsys.readouterr().err
+    env = measure(tree, {"threads": 1, "env_tasks": ["lift_block", "stack_bowls"], "seconds": 0.05})
+    assert set(env) == {"code", "lift_block/env_overhead_ratio", "stack_bowls/env_overhead_ratio"}
+    assert all(0.2 < v < 1.5 for k, v in env.items() if k != "code")  # env steps cost at least their mj_steps
+    assert main(["bench", "--against", str(tree)]) == 2
+    assert "--policies P,P or --env" in capsys.readouterr().err
 
 
 @pytest.mark.slow

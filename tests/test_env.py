@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import subprocess
 import sys
 
@@ -164,9 +165,11 @@ def test_scene_holds_still_under_the_home_targets():
 
 @pytest.mark.parametrize("task", ["stack_bowls", "insert_pen_cap"])
 def test_a_step_ends_where_a_full_forward_would_and_the_physics_is_unchanged(task):
-    """env.step recomputes positions, contacts and velocities after its substeps (not the
-    acceleration stage, which the next mj_step redoes): the trajectory, the contacts and the
-    verdicts are bit-identical to stepping with a full mj_forward after every control step."""
+    """env.step ends with mj_step1 (positions, contacts, velocities) and starts the next step at
+    mj_step2, so no stage runs twice: the trajectory, the contacts and the verdicts are
+    bit-identical to plain mj_steps with a full mj_forward after every control step. Halfway,
+    both are set to a state from outside (as a restored hand-over is), which env.step must
+    notice and step from scratch."""
     env = StairBenchEnv(task, obs_mode="state")
     ref = StairBenchEnv(task, obs_mode="state")
     env.reset(seed=4)
@@ -182,3 +185,38 @@ def test_a_step_ends_where_a_full_forward_would_and_the_physics_is_unchanged(tas
         assert env.data.ncon == ref.data.ncon and np.array_equal(env.data.xpos, ref.data.xpos)
         assert np.array_equal(obs["state"], ref.privileged_state())
         assert info["is_success"] == ref.task.evaluate(ref.data).success
+        if ref.data.time > 0.99 and ref.data.time < 1.02:  # once, about 1 s in
+            for e in (env, ref):
+                e.data.qpos[:] = e.model.qpos0
+                e.data.qpos[e.robot.qpos_adr] = e.robot.home_ctrl
+                e.task.initialize_episode(e.data, np.random.default_rng(9))
+                mujoco.mj_forward(e.model, e.data)
+
+
+@pytest.mark.parametrize("task", ["stack_bowls", "coin_into_safe", "open_lock"])
+def test_step_conditions_are_worked_out_when_read_and_describe_their_own_step(task):
+    """info["conditions"] is computed only when read (the step needs the success alone, which
+    stops at its first failing test), from a copy of that step's state: read after the episode
+    has moved on, it equals what a full evaluation said at that step, its conditions agree
+    with is_success, and it pickles as a plain dict (a vector env's infos)."""
+    env = StairBenchEnv(task, obs_mode="state")
+    env.reset(seed=2)
+    env.task.construct(env.data, "solved")
+    mujoco.mj_forward(env.model, env.data)
+    infos, eager = [], []
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        action = env.robot.home_ctrl + (rng.normal(0, 0.3, 14) if k > 25 else 0.0)  # solved, then knocked
+        *_, info = env.step(action.astype(np.float32))
+        infos.append(info)
+        eager.append(
+            env.task.verdict(env.data, env.task.latches()).conditions
+            if env.task.sound(env.data)
+            else {"physics_ok": False}
+        )
+    assert any(i["is_success"] for i in infos), "the constructed state never settled into a success"
+    for info, now in zip(infos, eager, strict=True):
+        assert dict(info["conditions"]) == now
+        assert info["is_success"] == all(now.values())
+    again = pickle.loads(pickle.dumps(infos[-1]))
+    assert type(again["conditions"]) is dict and again["conditions"] == eager[-1]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -638,3 +639,29 @@ def test_batched_rollouts_draw_each_trials_own_noise_and_differ_only_by_rounding
     assert res["compute"]["eval"]["batch"] == 3 and all(t["steps"] > 0 for t in res["trials"])
     with pytest.raises(ConfigError, match="--batch must be"):
         evaluate(run, 1, "cpu", progress=False, batch=0)
+
+
+def test_probe_refuses_demos_other_than_those_the_run_trained_on(tmp_path, data_dir, capsys):
+    """`probe --data-dir OTHER` read whatever demos were there: now their content digest must be
+    the one the run recorded, or the probe stops in one line."""
+    from stair_bench.demos.generate import generate
+    from stair_bench.harness.checkpoint import load_run
+
+    run = train_mod.train("bc", "fluent", TASKS, "smoke", tmp_path, data_dir, "cpu", progress=False)
+    smoke = PROFILES["smoke"]
+    _, spec, _, _ = load_run(run, "cpu")
+    obs = spec.observation
+    other = tmp_path / "other"
+    generate(TASKS[0], "fluent", smoke.episodes, seed=77, out=other / smoke.data_name, image_size=obs["image_size"],
+             progress=False, cameras=tuple(obs["cameras"]))  # fmt: skip
+    recorded = spec.data_files[0]["path"]
+    aside = tmp_path / "aside.h5"
+    shutil.move(recorded, aside)  # the run's own file gone: --data-dir is where the probe looks
+    capsys.readouterr()
+    try:
+        assert main(["probe", str(run), "--frames", "2", "--data-dir", str(other)]) == 2
+        err = capsys.readouterr().err
+        assert "not the demos this run trained on" in err and err.count("\n") == 1
+    finally:
+        shutil.move(aside, recorded)
+    assert main(["probe", str(run), "--frames", "2"]) == 0

@@ -15,7 +15,7 @@ import stair_bench
 
 ROOT = Path(stair_bench.__file__).parent
 LAYERS = [
-    ("errors", "paths", "tables", "geometry", "locks", "workers", "provenance", "values"),
+    ("errors", "paths", "tables", "geometry", "locks", "workers", "provenance", "values", "gl_backend"),
     ("render_meshes", "robot", "rendering"),
     ("tasks",),
     ("env",),

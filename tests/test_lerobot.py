@@ -136,3 +136,20 @@ def test_a_lerobot_policy_is_evaluated_through_the_adapter(tmp_path):
     assert trial["steps"] == 40 and not trial["success"]  # held still for the whole horizon
     assert HoldStill.calls >= 40 and HoldStill.resets >= 1
     assert {"observation.state", "observation.environment_state", "task"} <= HoldStill.seen
+
+
+def test_a_demo_file_given_twice_is_refused_and_a_finished_dataset_is_never_replaced(demos, tmp_path, capsys):
+    """`export F F` exported every demo twice; two exports into one folder replaced each
+    other's datasets. The second is refused, and the first export's dataset is kept."""
+    import stair_bench.data.lerobot as lr
+
+    for argv in ([demos[0], demos[0]], [demos[0].parent, demos[0]]):
+        assert main(["export", *map(str, argv), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+        assert "is given twice" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    (first,) = lr.export_lerobot(demos[:1], tmp_path, progress=False)
+    info = (first / "meta" / "info.json").read_bytes()
+    with pytest.raises(ConfigError, match="another export finished a dataset there"):  # one that began before it
+        lr._export_style(pa, pq, av, "fluent", demos[1:], first, 30, False)
+    assert (first / "meta" / "info.json").read_bytes() == info
+    assert [p.name for p in tmp_path.iterdir()] == ["fluent"]

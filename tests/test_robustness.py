@@ -160,6 +160,43 @@ def test_an_altered_render_mesh_cache_entry_is_rebuilt(private_cache):
     env.reset(seed=0)
 
 
+@pytest.mark.parametrize("damage", ["truncated", "empty", "foreign_npy", "not_zip"])
+def test_any_unreadable_render_mesh_entry_is_rebuilt(damage, private_cache):
+    """A torn, empty or foreign entry stopped every command, state-only ones too, and stayed
+    damaged: any failure to read an entry now rebuilds it."""
+    from stair_bench import render_meshes
+    from stair_bench.env import StairBenchEnv
+
+    StairBenchEnv(TASK, obs_mode="state")
+    (entry,) = list((private_cache / "render_meshes").glob("*.npz"))[:1]
+    good = entry.read_bytes()
+    if damage == "truncated":
+        entry.write_bytes(good[: len(good) // 2])
+    elif damage == "empty":
+        entry.write_bytes(b"")
+    elif damage == "foreign_npy":
+        with open(entry, "wb") as f:
+            np.save(f, np.arange(5))
+    else:
+        entry.write_bytes(b"\x00" * 4096)
+    env = StairBenchEnv(TASK, obs_mode="state")
+    env.reset(seed=0)
+    render_meshes._load(entry)  # rebuilt, and valid again
+
+
+def test_a_mujoco_gl_that_mujoco_refuses_stops_only_what_renders(tmp_path):
+    """MUJOCO_GL=bogus made `import mujoco` itself fail, so every command traced. Now a
+    state-only command runs and one that renders stops in one line that names the variable."""
+    env = {**os.environ, "MUJOCO_GL": "bogus", "STAIR_BENCH_CACHE": str(tmp_path / "cache")}
+    base = [sys.executable, "-m", "stair_bench.cli", "generate", "--task", TASK, "--style", "fluent", "--episodes", "1"]
+    ok = subprocess.run([*base, "--no-images", "--out", str(tmp_path / "a")], env=env, capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr[-500:]
+    bad = subprocess.run([*base, "--out", str(tmp_path / "b")], env=env, capture_output=True, text=True)
+    (err,) = [line for line in bad.stderr.splitlines() if "error:" in line]
+    assert bad.returncode == 2 and "MUJOCO_GL='bogus'" in err and "--no-images" in err, bad.stderr[-500:]
+    assert "Traceback" not in bad.stderr and not list((tmp_path / "b").rglob("*.h5"))
+
+
 @pytest.mark.parametrize("broken", ["cache_dir", "atomic_write"])
 def test_a_cache_that_cannot_be_written_warns_and_works_from_memory(broken, tmp_path, monkeypatch):
     """A read-only or full cache folder (simulated: tests may run as root, who writes anywhere)."""
@@ -372,3 +409,45 @@ def test_video_onto_a_folder_is_refused_before_rendering(tmp_path, capsys):
     assert main(["video", "--task", TASK, str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "is a folder" in err and "Traceback" not in err and not list(tmp_path.iterdir())
+
+
+def test_a_staged_folder_is_published_whole_or_not_at_all(tmp_path):
+    """Reports and exports build in a hidden sibling and take `out`'s place in one rename: a
+    failure publishes nothing, and a writer that publishes while another is building is
+    replaced whole, never mixed with it (two reports into one folder mixed their figures)."""
+    from stair_bench.paths import staged_folder
+
+    out = tmp_path / "report"
+    with staged_folder(out) as tmp:
+        (tmp / "report.md").write_text("first")
+        (tmp / "loss_cpu.png").write_bytes(b"cpu")
+    with pytest.raises(RuntimeError), staged_folder(out) as tmp:
+        (tmp / "report.md").write_text("half")
+        raise RuntimeError("killed halfway")
+    assert (out / "report.md").read_text() == "first"
+    with staged_folder(out) as a:
+        (a / "report.md").write_text("a")
+        with staged_folder(out) as b:  # another report finishes while this one is writing
+            (b / "report.md").write_text("b")
+            (b / "loss_state.png").write_bytes(b"state")
+        assert (out / "report.md").read_text() == "b"
+        (a / "loss_cpu.png").write_bytes(b"a-cpu")
+    assert sorted(p.name for p in out.iterdir()) == ["loss_cpu.png", "report.md"]
+    assert (out / "report.md").read_text() == "a" and (out / "loss_cpu.png").read_bytes() == b"a-cpu"
+    assert [p.name for p in tmp_path.iterdir()] == ["report"]  # no partial or old folder left
+
+
+def test_report_replaces_only_an_earlier_report(tmp_path, capsys):
+    run = tmp_path / "runs" / "r"
+    run.mkdir(parents=True)
+    trial = '{"task": "stack_bowls", "level": "easy", "seed": 1, "success": false, "steps": 3}'
+    (run / "results.json").write_text(f'{{"profile": "p", "policy": "a", "data": "b", "trials": [{trial}]}}')
+    mine = tmp_path / "notes"
+    mine.mkdir()
+    (mine / "todo.txt").write_text("keep")
+    assert main(["report", str(tmp_path / "runs"), "--out", str(mine)]) == 2
+    assert "not a report" in capsys.readouterr().err and (mine / "todo.txt").read_text() == "keep"
+    for _ in range(2):  # a new folder, then that report again: replaced whole
+        assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "rep")]) == 0
+    assert (tmp_path / "rep" / "report.md").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes", "rep", "runs"]

@@ -234,9 +234,16 @@ def _export_style(pa, pq, av, style: str, paths: list[Path], target: Path, fps: 
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if target.exists():  # an empty or unfinished folder of that name
-        shutil.rmtree(target)
-    os.replace(tmp, target)
+    try:  # a rename onto a missing or empty folder: never onto another export's finished dataset
+        os.rename(tmp, target)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if (target / "meta" / "info.json").exists():
+            raise ConfigError(
+                f"{target}: another export finished a dataset there while this one ran; it is kept as it is "
+                "(remove it and export again to replace it, or pass another --out)"
+            ) from None
+        raise ConfigError(f"{target} exists and is not a dataset; remove it or pass another --out") from None
     return target
 
 

@@ -21,7 +21,6 @@ import hashlib
 import json
 import pathlib
 import platform
-import zipfile
 from typing import Any
 
 import numpy as np
@@ -74,11 +73,11 @@ def load(task: str, seed: int, m: float) -> tuple[np.ndarray | None, dict[str, A
     if not path.is_file():
         return None
     try:
-        with np.load(path) as f:
+        with np.load(path, allow_pickle=False) as f:
             record = json.loads(str(f["record"]))
             state = f["state"] if "state" in f.files else None
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):  # JSONDecodeError is a ValueError
-        return None  # a torn or damaged entry: computed again
+    except Exception:
+        return None
     if not isinstance(record, dict) or (state is None and "handover_failed" not in record):
         return None
     if "m" in record:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from stair_bench.errors import ConfigError
-from stair_bench.harness.data import data_style
+from stair_bench.harness.data import content_digest, data_style
 from stair_bench.harness.run import RunSpec
 
 
@@ -54,6 +54,14 @@ def _files(spec: RunSpec, data_dir: str | Path | None, demos: str | Path | None)
             seed = int(recorded_header(f.file, ("config",))["config"]["seed"])
             want = generator_header(task, data_style(spec.data), seed, True, obs["image_size"], tuple(obs["cameras"]))
             check_header(f.file, path, want, f"regenerate them: {hint}")
+            record = next((r for r in spec.data_files if r["task"] == task), None)
+            if demos is None and record is not None and "digest" in record:  # the very demos it trained on
+                got = content_digest(f.groups[: record["episodes"]], record.get("actions", "actions"))
+                if got != record["digest"]:
+                    raise ConfigError(
+                        f"{path}: not the demos this run trained on (their content digest is {got}, the run "
+                        f"recorded {record['digest']}); pass the --data-dir it was trained with"
+                    )
         out[task] = path
     return out
 

@@ -577,6 +577,7 @@ def report(
     out = Path(out) if out else runs_dir / "report"
     if not runs_dir.is_dir():
         raise ConfigError(f"{runs_dir}: not a folder of runs; pass the --out of `stair-bench run` (e.g. runs)")
+    check_report_out(out)
     from stair_bench.harness.published import load_all, merge
 
     given_full, given_recovery = load_all(tuple(published))
@@ -588,7 +589,6 @@ def report(
     recovery = collect(runs_dir, "results_recovery.json", required=False)
     cells = collect(runs_dir, required=not (recovery or given_full or given_recovery))
     cells, recovery = merge(cells, given_full), merge(recovery, given_recovery)
-    out.mkdir(parents=True, exist_ok=True)  # only once there is something to report
     if data_dir is not None:
         from stair_bench.demos.generate import output_path
         from stair_bench.harness.config import get_profile
@@ -604,7 +604,29 @@ def report(
                 path = output_path(Path(data_dir) / folder, task, style)
                 if path.exists() and not any(Path(f).resolve() == path.resolve() for f in cell["data_files"]):
                     cell["data_files"].add(str(path.resolve()))
-    return write_report(cells, recovery, out, figures, f"under `{runs_dir}`")
+    from stair_bench.paths import staged_folder
+
+    with staged_folder(out) as tmp:  # a whole report or the one before: never two mixed
+        write_report(cells, recovery, tmp, figures, f"under `{runs_dir}`")
+    return out / "report.md"
+
+
+#: what a report folder holds besides its figures (*.png): the only folder `--out` may replace
+REPORT_FILES = ("report.md", "report.json", "rows.json", "study.json")
+
+
+def check_report_out(out: Path, kind: str = "report", needs: tuple[str, ...] = ("report.md",)) -> None:
+    """`--out` must be a new folder or an earlier report of this kind (holding `needs`), which
+    is replaced whole; never a file or any other folder, whose contents a report must not delete."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; give a folder for the {kind}")
+    if out.is_dir() and any(out.iterdir()):
+        names = {p.name for p in out.iterdir()}
+        if not set(needs) <= names or any(n not in REPORT_FILES and not n.endswith(".png") for n in names):
+            raise ConfigError(
+                f"--out {out} is a folder that is not a {kind}; give a new folder (or an old {kind}'s, "
+                "which is replaced whole)"
+            )
 
 
 def write_report(

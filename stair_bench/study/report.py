@@ -14,15 +14,13 @@ README's results summary between its markers; nothing else publishes.
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from stair_bench.errors import ConfigError
-from stair_bench.paths import umask
+from stair_bench.paths import staged_folder
 from stair_bench.provenance import BENCHMARK_VERSION
 from stair_bench.study import ledger, seedstats
 
@@ -273,9 +271,7 @@ def study_report(paths: list[str | Path], out: str | Path, figures: bool = True)
                          f"{BENCHMARK_VERSION}, {len(records) - len(current)} archived): "
                          + ", ".join(f"`{Path(p).name}`" for p in paths) + ".", ""]  # fmt: skip
     summary: dict[str, Any] = {"benchmark_version": BENCHMARK_VERSION}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with staged_folder(out) as tmp:
         if rows:
             table, summary["rows"] = rows_table(rows)
             prefix += ["## Rows, with the training seed as the unit", "",
@@ -310,40 +306,18 @@ def study_report(paths: list[str | Path], out: str | Path, figures: bool = True)
         write_report(full, recovery, tmp, figures, "in the ledgers (every trial pooled: the secondary view)",
                      tuple(prefix))  # fmt: skip
         (tmp / "study.json").write_text(json.dumps(summary, indent=1, default=float))
-        tmp.chmod(0o777 & ~umask())  # mkdtemp's 0700 would stay on the published folder
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out / "report.md", summary
-
-
-#: what a study report folder holds besides its figures: the only folder `--out` may replace
-REPORT_FILES = ("report.md", "report.json", "rows.json", "study.json")
 
 
 def check_out(out: Path, ledgers: list[str | Path]) -> None:
     """`--out` must be a new folder or an earlier study report (replaced whole); never a file, a
     ledger's folder or any other folder, whose contents a report must not delete."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out} is a file; give a folder for the report")
+    from stair_bench.harness.report import check_report_out
+
     inside = [p for p in ledgers if out == Path(p).resolve().parent or out in Path(p).resolve().parents]
     if inside:
         raise ConfigError(f"--out {out} holds the ledger {inside[0]}; give the report a folder of its own")
-    if out.is_dir() and any(out.iterdir()):
-        names = {p.name for p in out.iterdir()}
-        if not {"report.md", "study.json"} <= names or any(
-            n not in REPORT_FILES and not n.endswith(".png") for n in names
-        ):
-            raise ConfigError(
-                f"--out {out} is a folder that is not a study report; give a new folder (or an old report's)"
-            )
+    check_report_out(out, "study report", ("report.md", "study.json"))
 
 
 def readme_summary(summary: dict[str, Any]) -> list[str]:

@@ -148,31 +148,71 @@ class Task(abc.ABC):
 
     # --- state queries -----------------------------------------------------------------
     @abc.abstractmethod
+    def goal_tests(self, data: mujoco.MjData) -> Iterator[tuple[str, bool]]:
+        """The task's own named conditions of success (its docstring's "Success"), as
+        (name, holds) pairs, each worked out only when the caller reaches it: a control step
+        that needs the success alone stops at the first that fails (`succeeds`). The
+        decisive placement comes first, as it is the one that fails in most states."""
+
     def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
-        """The task's own named conditions of success (its docstring's "Success")."""
+        """Every one of `goal_tests`, as a dict."""
+        return dict(self.goal_tests(data))
 
     def evaluate(self, data: mujoco.MjData) -> Evaluation:
         """Success only when the physical goal is met and holds: the simulated state is sound
-        (`sound`), every one of the task's `goal_conditions` holds, and the objects that make
-        up the goal rest over the table. The guard lives here, not only in the env, so that no
-        caller reads a success off a blown-up, reset or interpenetrating state."""
+        (`sound`), every one of the task's `goal_tests` holds, and the objects that make up
+        the goal rest over the table. The guard lives here, not only in the env, so that no
+        caller reads a success off a blown-up, reset or interpenetrating state. Records this
+        state's latched conditions (see `latched_conditions`)."""
         if not self.sound(data):
             return Evaluation(False, {"physics_ok": False})
+        self.record_latches(data)
+        return self.verdict(data, self._latched)
+
+    def succeeds(self, data: mujoco.MjData) -> bool:
+        """`evaluate(data).success`, stopping at the first condition that fails: all that a
+        control step needs. It records the latched conditions as `evaluate` does."""
+        if not self.sound(data):
+            return False
+        self.record_latches(data)
+        return (
+            all(self._latched.values())
+            and self._at_rest(data)
+            and self._on_table(data)
+            and all(ok for _, ok in self.goal_tests(data))
+        )
+
+    def verdict(self, data: mujoco.MjData, latched: dict[str, bool]) -> Evaluation:
+        """Every condition of a sound state, with `latched` as the episode's latch record so
+        far; records nothing (the env's lazily read step conditions call it on a copy)."""
         cond = self.goal_conditions(data)
-        for name, ok in self.latched_conditions(data).items():  # false for good once violated
+        cond.update(latched)
+        cond["assembly_at_rest"] = self._at_rest(data)
+        cond["on_table"] = self._on_table(data)
+        return Evaluation(all(cond.values()), cond)
+
+    def latches(self) -> dict[str, bool]:
+        """A copy of this episode's latch record (name -> held at every step so far)."""
+        return dict(self._latched)
+
+    def record_latches(self, data: mujoco.MjData) -> None:
+        """Latch this state's `latched_conditions`: false for good once violated."""
+        for name, ok in self.latched_conditions(data).items():
             self.latch(name, ok)
-        cond.update(self._latched)
+
+    def _at_rest(self, data: mujoco.MjData) -> bool:
         # plain floats over the few goal objects: every control step asks
         lin, ang = REST_LINEAR**2, REST_ANGULAR**2
-        cond["assembly_at_rest"] = all(
+        return all(
             a * a + b * b + c * c < lin and d * d + e * e + f * f < ang
             for a, b, c, d, e, f in data.qvel[self._rest_dofs].tolist()
         )
+
+    def _on_table(self, data: mujoco.MjData) -> bool:
         x0, x1, y0, y1 = self._table
-        cond["on_table"] = all(
+        return all(
             z > -TABLE_MARGIN and x0 < x < x1 and y0 < y < y1 for x, y, z in data.xpos[self._rest_bodies].tolist()
         )
-        return Evaluation(all(cond.values()), cond)
 
     def begin_episode(self) -> None:
         """Forget what the last episode's latched conditions recorded (`env.reset` calls it)."""
@@ -193,8 +233,7 @@ class Task(abc.ABC):
         """Check one physics substep (joint positions only: the kinematics are not recomputed
         between substeps) and latch what it violates, as `latched_conditions` do. Default:
         the latched conditions themselves."""
-        for name, ok in self.latched_conditions(data).items():
-            self.latch(name, ok)
+        self.record_latches(data)
 
     def latch(self, name: str, ok: bool) -> None:
         """Record a latched condition's value now: false for good once false."""
@@ -205,7 +244,8 @@ class Task(abc.ABC):
         (MuJoCo resets a blown-up state to the model's origin pose), its objects placed off
         their model origin, and no part of the goal (`resting`) sunk deeper than DEEPEST_CONTACT
         into anything (a stand knocked to the floor may land hard: not the goal's concern)."""
-        if any(data.warning[i].number for i in INSTABILITY):
+        warnings = data.warning.number  # a view: no wrapper per warning
+        if any(warnings[i] for i in INSTABILITY):
             return False
         if not (math.isfinite(float(data.qpos.sum())) and math.isfinite(float(data.qvel.sum()))):
             return False  # a NaN or an infinity anywhere makes its sum one
@@ -213,8 +253,8 @@ class Task(abc.ABC):
             return False  # every object where the model defines it: never placed (a reset mjData)
         if data.ncon:
             con = data.contact
-            deep = con.dist < -DEEPEST_CONTACT
-            if deep.any() and np.isin(con.geom[deep], self._goal_geoms).any():
+            dist = con.dist
+            if dist.min() < -DEEPEST_CONTACT and np.isin(con.geom[dist < -DEEPEST_CONTACT], self._goal_geoms).any():
                 return False
         return True
 

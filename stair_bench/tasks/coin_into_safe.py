@@ -32,13 +32,14 @@ State observation (obs_mode="state"; each slot a position and a 6-D rotation, en
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from typing import ClassVar
 
 import mujoco
 import numpy as np
 
-from stair_bench.geometry import body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat
+from stair_bench.geometry import axial_radial, body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat
 from stair_bench.tasks import plan
 from stair_bench.tasks.base import ContactProbe, Task
 from stair_bench.tasks.objects import BRASS, METAL, WOOD, Part
@@ -56,12 +57,14 @@ STAND_X, STAND_Y = (0.26, 0.31), (-0.37, -0.31)
 YAW_RANGE = (-np.deg2rad(20), np.deg2rad(20))
 GRASP_ABOVE_CENTRE = 0.013  # TCP above the coin's centre: the pads hold its top edge
 FIT_TOL = 0.0005  # [m] contacts here settle this far into a surface; deeper is interpenetration
+#: The farthest a centre inside the walls can be from the safe's axis [m]
+INTERIOR_DIAGONAL = math.hypot(SAFE_HALF[0] - WALL + FIT_TOL, SAFE_HALF[1] - WALL + FIT_TOL)
 INSERT_DEPTH = 0.008  # coin's lowest point below the lid top when the arm lets go (pads 4 mm above it)
 
 
 def _coin_rotation(normal: np.ndarray) -> np.ndarray:
     """Coin frame for a coin standing upright with face normal `normal`: z = normal, x = up."""
-    z = normal / np.linalg.norm(normal)
+    z = normal / math.sqrt(float(normal @ normal))
     return np.array([[0.0, z[1], z[0]], [0.0, -z[0], z[1]], [1.0, 0.0, z[2]]])  # columns x, z cross x, z
 
 
@@ -153,6 +156,9 @@ class CoinIntoSafe(Task):
         """The whole coin inside the safe's interior: its extent (a disc of COIN_R, 2 COIN_HALF
         thick, at its own tilt) within the walls, above the floor and below the lid's underside,
         to within FIT_TOL. A coin wedged in the slot, or sunk into a wall or the floor, is not."""
+        height, off_axis = axial_radial(data, self._safe, self._coin, SAFE_H)
+        if height > -LID + FIT_TOL or off_axis > INTERIOR_DIAGONAL:
+            return False  # its centre above the lid's underside, or outside the walls: so is part of the disc
         slot = self._slot_frame(data)
         x, y, z = slot[:3, :3].T @ (data.xpos[self._coin] - slot[:3, 3])
         n = slot[:3, :3].T @ data.xmat[self._coin].reshape(3, 3)[:, 2]  # the coin's axis, safe frame
@@ -187,15 +193,12 @@ class CoinIntoSafe(Task):
             "inside": inside,
         }
 
-    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
-        cond = {
-            "inside": self._inside(data),
-            "safe_standing": self.standing(data, "safe"),
-            "safe_free": self.untouched(data, "safe"),
-            "released": not (self.arm_bodies & self._contacts.touching(data)),
-            "fallen": self._coin_in_slot_frame(data)[2] < -SAFE_H / 2,
-        }
-        return cond
+    def goal_tests(self, data: mujoco.MjData) -> Iterator[tuple[str, bool]]:
+        yield "inside", self._inside(data)
+        yield "safe_standing", self.standing(data, "safe")
+        yield "safe_free", self.untouched(data, "safe")
+        yield "released", not (self.arm_bodies & self._contacts.touching(data))
+        yield "fallen", self._coin_in_slot_frame(data)[2] < -SAFE_H / 2
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._safe in self._contacts.touching(data):

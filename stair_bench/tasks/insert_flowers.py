@@ -37,7 +37,16 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.geometry import axis_frame, body_pose, frame_pose, pose_matrix, tilted_down, yaw_quat, z_angle
+from stair_bench.geometry import (
+    axial_radial,
+    axis_frame,
+    body_pose,
+    frame_pose,
+    pose_matrix,
+    tilted_down,
+    yaw_quat,
+    z_angle,
+)
 from stair_bench.tasks import plan
 from stair_bench.tasks.base import ContactProbe, Task, heading_from_base
 from stair_bench.tasks.objects import CERAMIC, PLANT, Material, Part
@@ -147,6 +156,9 @@ class InsertFlowers(Task):
         return bool(in_bore and above_floor and within)
 
     def _inserted(self, data: mujoco.MjData, depth: float = DEPTH) -> bool:
+        height, off_axis = axial_radial(data, self._vase, self._flower, NECK_TOP)
+        if height > -depth or off_axis > VASE_R - VASE_WALL - STEM_R + FIT_TOL:
+            return False  # the stem's end not that deep, or outside the wall (the tests below)
         return bool(self._bottom_error(data)[2] <= -depth and self._through_bore(data))
 
     # --- state queries --------------------------------------------------------------------
@@ -159,18 +171,13 @@ class InsertFlowers(Task):
             "inserted": self._inserted(data),
         }
 
-    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
-        released = not (self.arm_bodies & self._contacts.touching(data))
-        speed = self.speed(data, "flower")
-        cond = {
-            "inserted": self._inserted(data),
-            "upright": bool(self._tilt(data) < TILT_TOL),
-            "vase_standing": self.standing(data, "vase"),
-            "vase_free": self.untouched(data, "vase"),
-            "released": released,
-            "at_rest": speed < REST_SPEED,
-        }
-        return cond
+    def goal_tests(self, data: mujoco.MjData) -> Iterator[tuple[str, bool]]:
+        yield "inserted", self._inserted(data)
+        yield "upright", bool(self._tilt(data) < TILT_TOL)
+        yield "vase_standing", self.standing(data, "vase")
+        yield "vase_free", self.untouched(data, "vase")
+        yield "released", not (self.arm_bodies & self._contacts.touching(data))
+        yield "at_rest", self.speed(data, "flower") < REST_SPEED
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._vase in self._contacts.touching(data):

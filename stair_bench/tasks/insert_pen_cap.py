@@ -32,6 +32,7 @@ State observation (obs_mode="state"; each slot a position and a 6-D rotation, en
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Iterator
 from typing import ClassVar
 
@@ -155,16 +156,12 @@ class InsertPenCap(Task):
             "capped": overlap >= OVERLAP and self._axis_angle(data) < COAXIAL_TOL,
         }
 
-    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
-        overlap = self._overlap(data)
+    def goal_tests(self, data: mujoco.MjData) -> Iterator[tuple[str, bool]]:
+        yield "overlap", self._overlap(data) >= OVERLAP
+        yield "coaxial", bool(self._axis_angle(data) < COAXIAL_TOL)
+        yield "released", not (self.arm_bodies & self._cap_contacts.touching(data))
         relative = self.velocity(data, "cap") - self.velocity(data, "pen")
-        cond = {
-            "overlap": overlap >= OVERLAP,
-            "coaxial": bool(self._axis_angle(data) < COAXIAL_TOL),
-            "released": not (self.arm_bodies & self._cap_contacts.touching(data)),
-            "at_rest": float(np.linalg.norm(relative)) < REST_SPEED,
-        }
-        return cond
+        yield "at_rest", math.sqrt(float(relative @ relative)) < REST_SPEED
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._pen in self._cap_contacts.touching(data):

@@ -17,6 +17,7 @@ Alignment phase
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import ClassVar
 
 import mujoco
@@ -77,10 +78,9 @@ class LiftBlock(Task):
         lifted = data.xpos[self._body, 2] - HALF_SIZE_M > 0.5 * LIFT_HEIGHT_M
         return {"grasped": grasped, "lifted": bool(lifted)}
 
-    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
-        held = self._held(data)
-        high = bool(data.xpos[self._body, 2] - HALF_SIZE_M >= LIFT_HEIGHT_M)
-        return {"held": held, "high": high}
+    def goal_tests(self, data: mujoco.MjData) -> Iterator[tuple[str, bool]]:
+        yield "high", bool(data.xpos[self._body, 2] - HALF_SIZE_M >= LIFT_HEIGHT_M)
+        yield "held", self._held(data)
 
     def target_pose(self, data: mujoco.MjData) -> np.ndarray:
         """The cube as it is, raised by the lift height."""

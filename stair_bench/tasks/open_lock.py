@@ -259,6 +259,8 @@ class OpenLock(Task):
         self._joint = {
             n: int(model.jnt_qposadr[model.joint(n).id]) for n in ("lock_cylinder", "lock_pin", "lock_shackle")
         }
+        self._mech_names = tuple(n.removeprefix("lock_") for n in self._joint)
+        self._mech_adr = np.array(list(self._joint.values()))
         mech = [model.body(n).id for n in ("lock_cylinder", "lock_pin")]
         self._mechanism = set(mech)
         self._key_contacts = ContactProbe(model, [self._key])
@@ -311,7 +313,7 @@ class OpenLock(Task):
 
     def mechanism(self, data: mujoco.MjData) -> dict[str, float]:
         """Pin depression [m], cylinder turn [rad] and shackle rise [m]."""
-        return {n.removeprefix("lock_"): float(data.qpos[a]) for n, a in self._joint.items()}
+        return dict(zip(self._mech_names, data.qpos[self._mech_adr].tolist(), strict=True))
 
     # --- state queries --------------------------------------------------------------------
     def key_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
@@ -339,14 +341,11 @@ class OpenLock(Task):
         m = self.mechanism(data)
         return any(not lo - slack <= m[name] <= hi + slack for name, (lo, hi, slack) in MECHANISM_RANGES.items())
 
-    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
+    def goal_tests(self, data: mujoco.MjData) -> Iterator[tuple[str, bool]]:
         m = self.mechanism(data)
-        cond = {
-            "shackle_open": m["shackle"] >= SHACKLE_OPEN,
-            "key_in": self.key_in(data),
-            "cylinder_turned": m["cylinder"] >= CYLINDER_TURNED,
-        }
-        return cond
+        yield "shackle_open", m["shackle"] >= SHACKLE_OPEN
+        yield "key_in", self.key_in(data)
+        yield "cylinder_turned", m["cylinder"] >= CYLINDER_TURNED
 
     def latched_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
         """No mechanism joint beyond its range at any step (a blow that drove one through and

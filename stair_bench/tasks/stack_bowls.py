@@ -33,7 +33,16 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from stair_bench.geometry import axis_frame, body_pose, pose_matrix, tilt_angle, tilted_down, yaw_quat, z_angle
+from stair_bench.geometry import (
+    axial_radial,
+    axis_frame,
+    body_pose,
+    pose_matrix,
+    tilt_angle,
+    tilted_down,
+    yaw_quat,
+    z_angle,
+)
 from stair_bench.tasks import plan
 from stair_bench.tasks.base import ContactProbe, Task, heading_from_base
 from stair_bench.tasks.objects import CERAMIC, PLASTIC, Part
@@ -119,6 +128,9 @@ class StackBowls(Task):
         return z_angle(data, self._large, self._small)
 
     def _placed(self, data: mujoco.MjData) -> bool:
+        height, off_axis = axial_radial(data, self._large, self._small, LARGE["wall"])
+        if abs(height) >= 0.003 or off_axis > CENTRE_TOL_M:
+            return False  # not at the goal's height or off its centre (d below)
         d = self._offset(data)
         return bool(
             np.hypot(d[0], d[1]) <= CENTRE_TOL_M and abs(d[2]) < 0.003 and self._relative_tilt(data) < TILT_TOL_RAD
@@ -133,19 +145,12 @@ class StackBowls(Task):
             "placed": self._placed(data),
         }
 
-    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
-        touching = self._contacts.touching(data)
-        released = not (self.arm_bodies & touching)
-        speed = self.speed(data, "small_bowl")
-        upright = tilt_angle(data.xmat[self._large].reshape(3, 3)) < TILT_TOL_RAD
-        cond = {
-            "placed": self._placed(data),
-            "released": released,
-            "at_rest": speed < REST_SPEED,
-            "upright": bool(upright),
-            "large_bowl_free": self.untouched(data, "large_bowl"),
-        }
-        return cond
+    def goal_tests(self, data: mujoco.MjData) -> Iterator[tuple[str, bool]]:
+        yield "placed", self._placed(data)
+        yield "released", not (self.arm_bodies & self._contacts.touching(data))
+        yield "at_rest", self.speed(data, "small_bowl") < REST_SPEED
+        yield "upright", bool(tilt_angle(data.xmat[self._large].reshape(3, 3)) < TILT_TOL_RAD)
+        yield "large_bowl_free", self.untouched(data, "large_bowl")
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         touching = self._contacts.touching(data)

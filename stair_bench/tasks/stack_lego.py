@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-from stair_bench.geometry import body_pose, pose_matrix, tilted_down, yaw_matrix, yaw_quat, z_angle
+from stair_bench.geometry import axial_radial, body_pose, pose_matrix, tilted_down, yaw_matrix, yaw_quat, z_angle
 from stair_bench.tasks import plan
 from stair_bench.tasks.base import ContactProbe, Task, heading_from_base
 from stair_bench.tasks.objects import HOLLOW_PLASTIC, PLASTIC, Part
@@ -168,6 +168,9 @@ class StackLego(Task):
         return np.array([*d, yaw, tilt])
 
     def _flush(self, data: mujoco.MjData) -> bool:
+        height, off_axis = axial_radial(data, self._base, self._brick, BASE_TOP)
+        if abs(height) >= FLUSH_TOL or off_axis >= CENTRE_TOL:
+            return False  # not at the seat's height or off its centre (dz, dx and dy below)
         dx, dy, dz, yaw, tilt = self._error(data)
         return bool(abs(dz) < FLUSH_TOL and tilt < TILT_TOL and yaw < YAW_TOL and np.hypot(dx, dy) < CENTRE_TOL)
 
@@ -176,17 +179,12 @@ class StackLego(Task):
         touching = self._contacts.touching(data)
         return {"grasped": self._fingers <= touching, "contact": self._base in touching, "seated": self._flush(data)}
 
-    def goal_conditions(self, data: mujoco.MjData) -> dict[str, bool]:
-        released = not (self.arm_bodies & self._contacts.touching(data))
-        speed = self.speed(data, "lego_brick")
-        cond = {
-            "seated": self._flush(data),
-            "base_standing": self.standing(data, "lego_base"),
-            "lego_base_free": self.untouched(data, "lego_base"),
-            "released": released,
-            "at_rest": speed < REST_SPEED,
-        }
-        return cond
+    def goal_tests(self, data: mujoco.MjData) -> Iterator[tuple[str, bool]]:
+        yield "seated", self._flush(data)
+        yield "base_standing", self.standing(data, "lego_base")
+        yield "lego_base_free", self.untouched(data, "lego_base")
+        yield "released", not (self.arm_bodies & self._contacts.touching(data))
+        yield "at_rest", self.speed(data, "lego_brick") < REST_SPEED
 
     def in_alignment(self, data: mujoco.MjData) -> bool:
         if self._base in self._contacts.touching(data):
