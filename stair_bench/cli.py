@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
@@ -14,6 +15,9 @@ from stair_bench.demos.styles import STYLES
 from stair_bench.errors import ConfigError, StairBenchError
 from stair_bench.provenance import DEFAULT_THREADS
 from stair_bench.values import arg
+
+#: errno values that mean the disk (or the user's quota, or the file-size limit) is full
+FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 def _task_rows() -> list[dict[str, object]]:
@@ -132,6 +136,33 @@ def cmd_export(args: argparse.Namespace) -> None:
                 f.demo(i, images=False)
     for path in export_lerobot(files, args.out, args.fps, progress=not args.quiet):
         print(f"wrote {path}")
+
+
+def cmd_repair(args: argparse.Namespace) -> None:
+    from stair_bench.data.reader import open_demo_file
+    from stair_bench.data.store import repair
+    from stair_bench.locks import exclusive
+
+    open_demo_file(args.file).close()  # a file that is there and is a demo file, before any lock is made
+    with exclusive(args.file, "stair-bench repair"):
+        kept, dropped = repair(args.file)
+    for line in dropped:
+        print(f"dropped {line}")
+    print(f"{args.file}: {kept} intact demos, one self-contained file" + ("" if dropped else "; nothing dropped"))
+
+
+def cmd_cache(args: argparse.Namespace) -> None:
+    import shutil
+
+    from stair_bench.paths import cache_dir
+
+    root = cache_dir()
+    for entry in sorted(p for p in root.iterdir() if p.is_dir()):
+        size = sum(f.stat().st_size for f in entry.rglob("*") if f.is_file())
+        print(f"{entry.name:16s} {size / 1e6:8.1f} MB")
+        if args.clear:
+            shutil.rmtree(entry, ignore_errors=True)
+    print(f"{'cleared' if args.clear else 'cache'}: {root} (rebuilt on next use; STAIR_BENCH_CACHE moves it)")
 
 
 def cmd_stats(args: argparse.Namespace) -> None:
@@ -474,6 +505,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_export)
 
+    p = sub.add_parser("repair", help="rewrite a damaged demo file as one file of its intact demos")
+    p.add_argument("file", metavar="FILE", help="a demo file (DIR/<task>/<style>.h5) an interrupted writer left")
+    p.set_defaults(func=cmd_repair)
+
+    p = sub.add_parser("cache", help="list this machine's caches (render meshes, hand-over states)")
+    p.add_argument("--clear", action="store_true", help="remove them; each is rebuilt when next needed")
+    p.set_defaults(func=cmd_cache)
+
     p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")
     p.add_argument("files", nargs="+", metavar="FILE")
     p.add_argument("--json", action="store_true")
@@ -610,6 +649,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())  # so that the interpreter's final flush is silent too
         return 0
     except OSError as e:
+        if e.errno in FULL:  # what was finished is kept (every writer writes by rename)
+            where = f" writing {e.filename}" if e.filename else ""
+            print(f"stair-bench: error: {os.strerror(e.errno)}{where}; free some space (or give another --out, "
+                  "or STAIR_BENCH_CACHE), then run the same command again: finished work is kept",
+                  file=sys.stderr)  # fmt: skip
+            return 2
         if e.filename is None:  # not about a path the user gave: a real fault, keep its traceback
             raise
         what = e.strerror or type(e).__name__

@@ -227,3 +227,17 @@ def test_a_task_without_a_scripted_plan_is_refused_up_front(tmp_path, capsys):
     with pytest.raises(ConfigError, match="no scripted plan"):
         generate("lift_block", "fluent", 1, out=tmp_path, images=False, progress=False)
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_cache_lists_and_clears_the_machine_caches(tmp_path, monkeypatch, capsys):
+    """The command that error messages name for a damaged cache (`cache --clear`) exists."""
+    monkeypatch.setenv("STAIR_BENCH_CACHE", str(tmp_path))
+    (tmp_path / "render_meshes").mkdir()
+    (tmp_path / "render_meshes" / "piper-x.npz").write_bytes(b"\0" * 2_000_000)
+    (tmp_path / "handovers").mkdir()
+    assert main(["cache"]) == 0
+    out = capsys.readouterr().out
+    assert "render_meshes" in out and "2.0 MB" in out and "handovers" in out
+    assert (tmp_path / "render_meshes" / "piper-x.npz").exists()
+    assert main(["cache", "--clear"]) == 0
+    assert "cleared" in capsys.readouterr().out and list(tmp_path.iterdir()) == []

@@ -451,3 +451,113 @@ def test_report_replaces_only_an_earlier_report(tmp_path, capsys):
         assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "rep")]) == 0
     assert (tmp_path / "rep" / "report.md").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes", "rep", "runs"]
+
+
+# --- a lock file is advice: a writer trusts nothing it did not write ------------------------------
+@pytest.mark.parametrize("removed", ["lock", "parts", "one_part"])
+def test_a_writer_whose_lock_or_parts_are_removed_stops_and_repair_keeps_the_intact_demos(
+    removed, tmp_path, capsys, monkeypatch
+):
+    """Deleting a live lock file or the `.parts/` folder let a second writer in or took the
+    demos from under the first, which then reported success on a damaged file and every rerun
+    traced. Now the writer stops in one line before its next change, a rerun that finds parts
+    missing stops too, both name `repair`, and `repair` keeps exactly the intact demos."""
+    from stair_bench.data import store
+    from stair_bench.data.reader import DemoFile
+    from stair_bench.locks import lock_path
+
+    out = tmp_path / "data"
+    path = out / TASK / "fluent.h5"
+    argv = ["generate", "--task", TASK, "--style", "fluent", "--episodes", "3", "--no-images", "--out", str(out)]
+    real_append = store.DemoWriter.append
+
+    def append_then_disturb(self, demo, attempts, failed):
+        real_append(self, demo, attempts, failed)
+        if self.count == 2:
+            if removed == "lock":
+                lock_path(path).unlink()
+            elif removed == "parts":
+                shutil.rmtree(store.parts_dir(path))
+            else:
+                (store.parts_dir(path) / "demo_0.h5").unlink()
+
+    monkeypatch.setattr(store.DemoWriter, "append", append_then_disturb)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    expect = {
+        "lock": "was removed or replaced while this process held it",
+        "parts": "changed while this writer held it",
+        "one_part": "demo_0's part fluent.h5.parts/demo_0.h5 is missing or damaged, so nothing was packed",
+    }
+    assert expect[removed] in err and "Traceback" not in err, err
+    monkeypatch.undo()
+    if removed == "lock":  # nothing was lost: the rerun goes on from the two demos
+        assert main(argv) == 0
+    else:
+        assert main(argv) == 2  # it will not resume on demos that are gone
+        assert "`stair-bench repair" in capsys.readouterr().err
+        assert main(["repair", str(path)]) == 0
+        printed = capsys.readouterr().out
+        assert printed.count("dropped demo_") == (2 if removed == "parts" else 1)
+        with DemoFile(path) as f:
+            assert len(f) == (
+                0 if removed == "parts" else 2
+            )  # one_part: the third demo was made, then the pack refused
+        assert main(argv) == 0
+    with DemoFile(path) as f:
+        assert len(f) == 3 and len({f.info(i)["seed"] for i in range(3)}) == 3
+        for i in range(3):
+            f.demo(i)  # every array against its checksum
+    assert not store.parts_dir(path).exists()
+    assert main(["repair", str(path)]) == 0 and "nothing dropped" in capsys.readouterr().out
+
+
+def _limited(size: int):
+    """A child's file-size limit (RLIMIT_FSIZE): any write past `size` bytes fails with EFBIG,
+    as a full disk fails with ENOSPC, and no test needs a small filesystem to be mounted."""
+    import resource
+
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the error, not the signal that would kill
+        resource.setrlimit(resource.RLIMIT_FSIZE, (size, size))
+
+    return apply
+
+
+@pytest.mark.parametrize("writer", ["demo_part", "checkpoint"])
+def test_a_full_disk_is_one_line_and_leaves_no_partial_output(writer, tmp_path, private_cache):
+    env = {**os.environ, "STAIR_BENCH_CACHE": str(private_cache)}
+    cli = [sys.executable, "-m", "stair_bench.cli"]
+    data = tmp_path / "data"
+    if writer == "demo_part":
+        argv = [
+            *cli,
+            "generate",
+            "--task",
+            TASK,
+            "--style",
+            "fluent",
+            "--episodes",
+            "2",
+            "--no-images",
+            "--out",
+            str(data),
+        ]
+    else:
+        from stair_bench.harness.config import PROFILES
+        from stair_bench.harness.data import ensure_data
+
+        smoke = PROFILES["smoke-state"]
+        ensure_data([TASK], "fluent", smoke, data / smoke.data_name, progress=False)  # made here, unlimited
+        argv = [*cli, "train", "--policy", "bc", "--profile", "smoke-state", "--tasks", TASK,
+                "--out", str(tmp_path / "runs"), "--data-dir", str(data)]  # fmt: skip
+    proc = subprocess.run(argv, env=env, capture_output=True, text=True, preexec_fn=_limited(20_000), timeout=600)
+    errors = [line for line in proc.stderr.splitlines() if "error:" in line]
+    assert proc.returncode == 2 and len(errors) == 1 and "File too large" in errors[0], proc.stderr[-800:]
+    assert "Traceback" not in proc.stderr and "run the same command again" in errors[0]
+    left = sorted(p.name for p in tmp_path.rglob("*") if p.is_file())
+    if writer == "demo_part":
+        assert not list(tmp_path.rglob("*.h5")) and not list(tmp_path.rglob("*.parts")), left
+    else:
+        assert not list(tmp_path.rglob("checkpoint.pt")) and not [n for n in left if n.endswith(".pt")], left
+    assert not [n for n in left if n.endswith(".tmp")], left

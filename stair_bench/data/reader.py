@@ -109,6 +109,25 @@ def array_checksums(group: h5py.Group, arrays: dict[str, np.ndarray] | None = No
     return out
 
 
+def verify_group(group: h5py.Group) -> str | None:
+    """Why a demo group cannot be trusted (None: it can): an array that differs from its
+    recorded checksum, or an image stream that does not decompress (zlib checks its own)."""
+    try:
+        recorded = group.attrs.get("checksums")
+        if recorded is not None:
+            want, have = json.loads(recorded), array_checksums(group)
+            bad = sorted(k for k in want if have.get(k) != want[k])
+            if bad:
+                return f"{bad[0]} does not match its checksum"
+        images = []
+        group.visititems(lambda key, ds: images.append(ds) if isinstance(ds, h5py.Dataset) and is_image(ds) else None)
+        for ds in images:
+            ds[()]
+    except (OSError, ValueError, KeyError) as e:
+        return f"unreadable ({e})"
+    return None
+
+
 class DemoFile:
     """A demo file: `len`, `demo(i)` (a dict of numpy arrays), `info(i)` (its attributes)."""
 

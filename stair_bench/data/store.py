@@ -24,16 +24,25 @@ When the run completes, the demos are copied into one self-contained file (renam
 index) and the parts are removed; a writer that finds a packed file beside its parts (killed
 in between) drops the parts. Temporary files of failed writes are removed, then or at the next
 start. One writer at a time: `generate` holds the output's lock (`stair_bench/locks.py`).
+
+A lock file is advice: a person can delete it, or the `.parts/` folder, under a live writer.
+So the writer trusts nothing it did not write. Before every change it checks that the file
+and the parts folder are as it left them, and that its lock is still the one on disk. It
+checks that every part it links exists and holds its demo, when it resumes and again before
+it packs. Anything else stops it in one line, with nothing changed, and names `repair`:
+`stair-bench repair FILE` keeps the intact demos, checked against their checksums.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import io
 import json
 import os
 import shutil
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -44,7 +53,7 @@ import numpy as np
 from stair_bench.data.reader import array_checksums, check_header, open_demo_file
 from stair_bench.data.schema import DEMO_ATTRS, SCHEMA, DatasetError
 
-__all__ = ["SCHEMA", "DatasetError", "DemoWriter", "parts_dir"]
+__all__ = ["SCHEMA", "DatasetError", "DemoWriter", "parts_dir", "repair"]
 _POOL = ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1)))
 IMAGE_COMPRESSION = {"compression": "gzip", "compression_opts": 1}  # fast; ~3x on renders
 
@@ -54,18 +63,40 @@ def parts_dir(path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def _atomic_h5(path: Path) -> Iterator[h5py.File]:
+def _atomic_h5(path: Path, in_memory: bool = True) -> Iterator[h5py.File]:
     """An h5py.File written at a temporary name and renamed onto `path` when the block ends;
-    a failure (a full disk, an error) removes the temporary file and leaves `path` as it was."""
+    a failure (a full disk, an error) removes the temporary file and leaves `path` as it was.
+
+    With `in_memory` (parts and indexes: one demo at most) HDF5 writes into memory and the
+    file's bytes reach the disk by a plain write: a full disk is then a clean OSError, where
+    HDF5 failing a write inside its own close can crash the process. The pack (every demo)
+    is written by HDF5 itself, after a check that the disk has room for it (`_room_for`)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with h5py.File(tmp, "w") as f:
-            yield f
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
+        if in_memory:
+            buffer = io.BytesIO()
+            with h5py.File(buffer, "w") as f:
+                yield f
+            with open(tmp, "wb") as out:
+                out.write(buffer.getbuffer())
+                out.flush()
+                os.fsync(out.fileno())
+        else:
+            with h5py.File(tmp, "w") as f:
+                yield f
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _room_for(folder: Path, need: int) -> None:
+    """OSError(ENOSPC) before a write of about `need` bytes that the disk has no room for."""
+    free = shutil.disk_usage(folder).free
+    if free < need * 1.05 + 2**20:
+        raise OSError(errno.ENOSPC, f"No space left on device (the pack needs about {need / 1e6:.0f} MB, "
+                      f"{free / 1e6:.0f} MB are free)", str(folder))  # fmt: skip
 
 
 def _write_images(group: h5py.Group, key: str, frames: np.ndarray) -> None:
@@ -112,8 +143,16 @@ class DemoWriter:
     style, config); a mismatch is an error, never a silent mix of two configurations.
     """
 
-    def __init__(self, path: str | os.PathLike, header: dict[str, Any], extra: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        header: dict[str, Any],
+        extra: dict[str, Any] | None = None,
+        guard: Callable[[], None] | None = None,
+    ) -> None:
+        """`guard` is called before every change (the output's `locks.Lock.check`)."""
         self.path = Path(path)
+        self._guard = guard or (lambda: None)
         self.parts = parts_dir(self.path)
         self.header = header
         self.extra = extra or {}  # attributes not checked on resume (package versions)
@@ -130,6 +169,37 @@ class DemoWriter:
         if self.path.exists():
             self._resume()
         self._adopt_parts()
+        self._stamp = self._on_disk()
+
+    # --- trusting nothing it did not write -----------------------------------------------------
+    def _on_disk(self) -> tuple:
+        """What this writer left: the file's identity and the parts folder's (by inode)."""
+        try:
+            st = os.stat(self.path)
+            file = (st.st_ino, st.st_mtime_ns, st.st_size)
+        except FileNotFoundError:
+            file = None
+        try:
+            parts = os.stat(self.parts).st_ino
+        except FileNotFoundError:
+            parts = None
+        return file, parts
+
+    def _check(self) -> None:
+        """Before a change: the lock still ours, the file and its parts as this writer left them."""
+        self._guard()
+        if self._on_disk() != self._stamp:
+            raise DatasetError(
+                f"{self.path} or its {self.parts.name}/ changed while this writer held it (another writer, or a "
+                f"removed lock file or folder): stopped without touching it; {repair_hint(self.path)}"
+            )
+
+    def _check_parts(self, what: str) -> None:
+        for i, (file, group) in enumerate(self.links):
+            if not part_intact(self.path.parent / file, group):
+                raise DatasetError(
+                    f"{self.path}: demo_{i}'s part {file} is missing or damaged, so {what}; {repair_hint(self.path)}"
+                )
 
     def _remove_temporaries(self) -> None:
         """Temporary files of earlier writers of this output (killed, or out of disk): the
@@ -156,6 +226,7 @@ class DemoWriter:
             self.links = [(f"{self.parts.name}/packed.h5", f"/data/{n}") for n in names]
         else:
             self.links = [(link.filename, link.path) for link, _ in links]
+            self._check_parts("the file cannot be resumed")
 
     def _adopt_parts(self) -> None:
         """Part files finished after the index was last written (killed in between)."""
@@ -193,10 +264,12 @@ class DemoWriter:
 
     def _unpack(self) -> None:
         """Before the first change to a finished file: it becomes a part, linked from an index."""
+        self._check()
         self.parts.mkdir(exist_ok=True)
         if self._packed:
             os.replace(self.path, self.parts / "packed.h5")
             self._packed = False
+        self._stamp = self._on_disk()
 
     def skip(self, index: int, attempts: int, failed_seeds: list[int]) -> None:
         """A generator slot whose every seed failed: counted, and the index rewritten."""
@@ -211,10 +284,15 @@ class DemoWriter:
         i = self.count
         self._unpack()
         part = self.parts / f"demo_{i}.h5"
-        with _atomic_h5(part) as f:
-            write_demo_group(f.create_group(f"data/demo_{i}"), demo)
-            run = {"attempts": attempts, "failed_seeds": failed_seeds, "next_index": demo.index + 1}
-            f.attrs["run"] = json.dumps(run)
+        try:
+            with _atomic_h5(part) as f:
+                write_demo_group(f.create_group(f"data/demo_{i}"), demo)
+                run = {"attempts": attempts, "failed_seeds": failed_seeds, "next_index": demo.index + 1}
+                f.attrs["run"] = json.dumps(run)
+        except BaseException:  # a full disk, a kill: the part's temporary file is gone; no empty folder either
+            with contextlib.suppress(OSError):
+                self.parts.rmdir()  # only if empty
+            raise
         self.attempts += attempts
         self.failed_seeds += failed_seeds
         self.next_index = demo.index + 1
@@ -231,20 +309,87 @@ class DemoWriter:
         f.attrs["episodes"] = self.count
 
     def _write_index(self) -> None:
+        self._check()
         with _atomic_h5(self.path) as f:
             self._attrs(f)
             data = f.create_group("data")
             for i, (file, group) in enumerate(self.links):
                 data[f"demo_{i}"] = h5py.ExternalLink(file, group)
+        self._stamp = self._on_disk()
 
     def finish(self) -> None:
         """Copy every demo into one self-contained file (renamed over the index); drop the parts."""
-        if not self.parts.exists():
+        if not self.parts.exists() and self._packed:
             return
-        with _atomic_h5(self.path) as f:
+        self._check()
+        self._check_parts("nothing was packed")
+        _room_for(
+            self.path.parent, sum((self.path.parent / file).stat().st_size for file in {f for f, _ in self.links})
+        )
+        with _atomic_h5(self.path, in_memory=False) as f:
             self._attrs(f)
             data = f.create_group("data")
             for i, (file, group) in enumerate(self.links):
                 with h5py.File(self.path.parent / file, "r") as src:
                     src.copy(src[group], data, name=f"demo_{i}")
         shutil.rmtree(self.parts)  # a kill before this: the next writer finds the packed file and drops them
+        self._packed, self._stamp = True, self._on_disk()
+
+
+def repair_hint(path: Path) -> str:
+    return f"once nothing else writes it, `stair-bench repair {path}` keeps its intact demos"
+
+
+def part_intact(file: Path, group: str) -> bool:
+    """Whether `file` opens and holds demo `group` with a demo's attributes and arrays (their
+    contents are checked against their checksums when read)."""
+    try:
+        with h5py.File(file, "r") as f:
+            g = f[group]
+            return all(a in g.attrs for a in DEMO_ATTRS) and "actions" in g
+    except (OSError, KeyError, ValueError):
+        return False
+
+
+def repair(path: str | os.PathLike) -> tuple[int, list[str]]:
+    """Rewrite a demo file that a disturbed writer left damaged as one self-contained file of
+    its intact demos: those whose part opens and whose arrays match their checksums, in their
+    order. The file's own attributes (settings, seeds tried) are kept, so `generate` goes on
+    from where it was. Returns (demos kept, what was dropped and why). The caller holds the
+    output's lock. A file whose index is unreadable cannot be repaired (its settings are gone)."""
+    from stair_bench.data.reader import verify_group
+
+    path = Path(path)
+    with open_demo_file(path) as f:
+        attrs = dict(f.attrs)
+        names = sorted(f["data"], key=lambda n: int(n.split("_")[1]))
+        links = []
+        for n in names:
+            link = f["data"].get(n, getlink=True)
+            links.append(
+                (link.filename, link.path) if isinstance(link, h5py.ExternalLink) else (path.name, f"/data/{n}")
+            )
+    kept, dropped = [], []
+    for name, (file, group) in zip(names, links, strict=True):
+        source = path.parent / file
+        problem = None if part_intact(source, group) else "its part is missing or damaged"
+        if problem is None:
+            with h5py.File(source, "r") as src:
+                problem = verify_group(src[group])
+        if problem:
+            dropped.append(f"{name}: {problem}")
+        else:
+            kept.append((source, group))
+    parts = parts_dir(path)
+    if not dropped and all(src == path for src, _ in kept) and not parts.exists():
+        return len(kept), []  # packed and intact: nothing to do
+    _room_for(path.parent, sum(src.stat().st_size for src in {src for src, _ in kept}))
+    with _atomic_h5(path, in_memory=False) as f:
+        f.attrs.update(attrs)
+        f.attrs["episodes"] = len(kept)
+        data = f.create_group("data")
+        for i, (source, group) in enumerate(kept):
+            with h5py.File(source, "r") as src:
+                src.copy(src[group], data, name=f"demo_{i}")
+    shutil.rmtree(parts, ignore_errors=True)
+    return len(kept), dropped

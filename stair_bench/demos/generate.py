@@ -151,8 +151,8 @@ def generate(
     if images:
         _image_hw(image_size)  # a size the renderer can make, checked before anything runs
     header = generator_header(task, style, seed, images, image_size, cameras)
-    with exclusive(path, "stair-bench generate"):
-        writer = DemoWriter(path, header, extra={"versions": versions()})
+    with exclusive(path, "stair-bench generate") as lock:
+        writer = DemoWriter(path, header, extra={"versions": versions()}, guard=lock.check)
         _fill(writer, episodes, (task, style, seed, images, image_size, cameras), workers, progress)
         writer.finish()
     return path

@@ -5,6 +5,7 @@ and other-version files."""
 from __future__ import annotations
 
 import hashlib
+import io
 from pathlib import Path
 from typing import Any
 
@@ -64,7 +65,9 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     """`state` with its digest (`state_digest`), written by rename: a reader checks the one
     against the other, as demo files carry checksums of their arrays."""
     sealed = {**state, DIGEST_KEY: state_digest(state)}
-    atomic_write(path, lambda tmp: torch.save(sealed, tmp))
+    buffer = io.BytesIO()  # serialised in memory, written by a plain write: a full disk is then an
+    torch.save(sealed, buffer)  # OSError(ENOSPC) that names itself, not torch's zip writer's RuntimeError
+    atomic_write(path, lambda tmp: tmp.write_bytes(buffer.getbuffer()))
 
 
 DIGEST_KEY = "sha256"
