@@ -410,8 +410,16 @@ class _Help(argparse.HelpFormatter):
         return text
 
 
+class _Parser(argparse.ArgumentParser):
+    """A usage mistake is one line, as every other error is, and says where the usage is
+    (argparse would print the whole usage block first)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {values.one_line(message)} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stair-bench", description=__doc__)
+    parser = _Parser(prog="stair-bench", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     add_parser = sub.add_parser
     sub.add_parser = lambda *a, **k: add_parser(*a, formatter_class=_Help, **k)  # type: ignore[method-assign]
@@ -642,7 +650,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"unrecognized arguments: {' '.join(extra)}")
         args.func(args)
     except StairBenchError as e:
-        print(f"stair-bench: error: {e}", file=sys.stderr)
+        print(f"stair-bench: error: {values.one_line(str(e))}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # `stair-bench tasks --json | head`: the reader has what it wanted
         devnull = os.open(os.devnull, os.O_WRONLY)
@@ -650,7 +658,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     except OSError as e:
         if e.errno in FULL:  # what was finished is kept (every writer writes by rename)
-            where = f" writing {e.filename}" if e.filename else ""
+            where = f" writing {values.one_line(str(e.filename))}" if e.filename else ""
             print(f"stair-bench: error: {os.strerror(e.errno)}{where}; free some space (or give another --out, "
                   "or STAIR_BENCH_CACHE), then run the same command again: finished work is kept",
                   file=sys.stderr)  # fmt: skip
@@ -658,7 +666,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if e.filename is None:  # not about a path the user gave: a real fault, keep its traceback
             raise
         what = e.strerror or type(e).__name__
-        print(f"stair-bench: error: {e.filename}: {what}; check the path you gave (--out, a file or folder "
+        where = values.one_line(str(e.filename))
+        print(f"stair-bench: error: {where}: {what}; check the path you gave (--out, a file or folder "
               "argument): it must be a folder or file this user can create and write", file=sys.stderr)  # fmt: skip
         return 2
     except KeyboardInterrupt:

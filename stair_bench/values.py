@@ -103,3 +103,10 @@ def arg(check: Callable[..., Any], what: str, **kwargs: Any) -> Callable[[str], 
 
     parse.__name__ = what
     return parse
+
+
+def one_line(text: str) -> str:
+    """`text` with every character a terminal would not print as itself (a newline, a carriage
+    return, an escape, a byte that was not UTF-8) written as its escape: an error message that
+    quotes a user's value stays one line, and shows the value as it really is."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
