@@ -41,6 +41,13 @@ def _task_rows() -> list[dict[str, object]]:
 
 
 def cmd_tasks(args: argparse.Namespace) -> None:
+    if args.figure:
+        from stair_bench.video import tasks_figure
+
+        if Path(args.figure).suffix.lower() not in (".png", ".jpg", ".pdf", ".svg"):
+            raise ConfigError(f"--figure {args.figure}: give a .png, .jpg, .pdf or .svg file to write")
+        print(f"wrote {tasks_figure(args.figure)}")
+        return
     rows = _task_rows()
     if args.json:
         print(json.dumps(rows, indent=2))
@@ -279,7 +286,7 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     presets = ", ".join(sorted(f.stem for f in presets_dir().glob("*.toml")))
     p.add_argument("--policy", required=True, help=f"a preset in policies/ ({presets}) or a .toml path")
     p.add_argument("--data", default="fluent", help=f"the demonstrations' style: {', '.join(STYLES)}")
-    p.add_argument("--tasks", nargs="+", help="task names (default: the six paper tasks)")
+    p.add_argument("--tasks", nargs="+", help=f"some of {_paper_names()} (default: all six)")
     p.add_argument("--profile", default="smoke", help="smoke, smoke-state, cpu, state or paper")
     p.add_argument("--out", help="runs folder (default: runs)")
     p.add_argument("--data-dir", help="demo files go to DATA_DIR/<profile>/ (default: data, or OUT/data with --out)")
@@ -410,26 +417,51 @@ class _Help(argparse.HelpFormatter):
         return text
 
 
+def _paper_names() -> str:
+    """The paper tasks, from the registry (what `generate`, `train` and `run` take)."""
+    from stair_bench.tasks import paper_tasks
+
+    return ", ".join(t.name for t in paper_tasks())
+
+
+def _all_names() -> str:
+    from stair_bench.tasks import TASKS
+
+    return ", ".join(TASKS)
+
+
 class _Parser(argparse.ArgumentParser):
     """A usage mistake is one line, as every other error is, and says where the usage is
-    (argparse would print the whole usage block first)."""
+    (argparse would print the whole usage block first). No abbreviated flags: `--episode`
+    for `--episodes` would keep working after a rename, so scripts and docs would go stale."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {values.one_line(message)} (see `{self.prog} --help`)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="stair-bench", description=__doc__)
+    from stair_bench.paths import presets_dir
+
+    presets = ", ".join(sorted(f.stem for f in presets_dir().glob("*.toml")))
+    epilog = (f"paper tasks: {_paper_names()} (all tasks: {_all_names()}). policies (presets in policies/): "
+              f"{presets}. demonstration styles: {', '.join(STYLES)}. `stair-bench COMMAND --help`: "
+              "each command's options and defaults.")  # fmt: skip
+    parser = _Parser(prog="stair-bench", description=__doc__, epilog=epilog)
     sub = parser.add_subparsers(dest="command", required=True)
     add_parser = sub.add_parser
     sub.add_parser = lambda *a, **k: add_parser(*a, formatter_class=_Help, **k)  # type: ignore[method-assign]
 
     p = sub.add_parser("tasks", help="list the registered tasks")
     p.add_argument("--json", action="store_true", help="print a JSON list of objects")
+    p.add_argument("--figure", metavar="OUT.png", help="draw the six paper tasks at their start and solved instead")
     p.set_defaults(func=cmd_tasks)
 
     p = sub.add_parser("generate", help="write scripted demonstrations to DIR/<task>/<style>.h5")
-    p.add_argument("--task", default="all", help="a task name, or 'all' (the six paper tasks)")
+    p.add_argument("--task", default="all", help=f"one of {_paper_names()}, or 'all' (the six)")
     p.add_argument("--style", required=True, help=", ".join(STYLES))
     p.add_argument("--episodes", type=arg(values.count, "--episodes"), default=10, help="successful demos per task")
     p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0, help="demo i first tries env seed SEED + i")
@@ -458,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the demonstrator as a recovery reference row",
     )
     p.add_argument("--trials", type=arg(values.count, "--trials"), help="per task (default: the profile's)")
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--video", action="store_true", help="also write an mp4 per trial")
     p.add_argument("--workers", type=arg(values.count, "--workers"), default=1, help="processes sharing the trials")
     p.add_argument("--threads", type=arg(values.count, "--threads"), default=DEFAULT_THREADS,
@@ -473,7 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--protocol", default="full", help="full (whole episodes) or recovery (perturbed hand-overs)")
     p.add_argument("--offsets", default="0,1,2,3", help="recovery: offsets in capture ranges")
-    p.add_argument("--tasks", nargs="+", help="with scripted-*: task names (default: the six paper tasks)")
+    p.add_argument("--tasks", nargs="+", help=f"with scripted-*: some of {_paper_names()} (default: all six)")
     p.add_argument("--out", default="runs", help="with scripted-*: where its reference row goes")
     p.set_defaults(func=cmd_eval)
 
@@ -501,7 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data-dir", help="where the run's demos are, if not where it recorded them")
     p.add_argument("--demos", metavar="DIR", help="held-out demos instead (DIR/<task>/<data>.h5, from `generate`)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--save", action="store_true", help="also write RUN/probe.json (read by `report`)")
     p.set_defaults(func=cmd_probe)
 
@@ -523,7 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("stats", help="episodes, success, phase frames, alpha and spread of demo files")
     p.add_argument("files", nargs="+", metavar="FILE")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--plot", metavar="OUT.png", help="Fig. 4-style figure of the alignment states")
     p.add_argument(
         "--resample",
@@ -535,11 +567,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("video", help="a recorded demo (FILE --demo i) or a short clip of a task scene")
     p.add_argument("paths", nargs="*", metavar="[FILE] OUT", help="a demo file written by `generate`, and the output")
     p.add_argument("--demo", type=arg(values.count, "--demo", minimum=0), default=0, help="which demo of FILE")
-    p.add_argument("--task")
-    p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0)
-    p.add_argument("--seconds", type=arg(values.positive, "--seconds"), default=3.0)
-    p.add_argument("--height", type=arg(values.count, "--height", minimum=8), default=360)
-    p.add_argument("--width", type=arg(values.count, "--width", minimum=8), default=640)
+    p.add_argument("--task", help=f"instead of FILE, a scene of one of {_all_names()}")
+    p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0, help="with --task: the scene's seed")
+    p.add_argument("--seconds", type=arg(values.positive, "--seconds"), default=3.0, help="with --task: clip length")
+    p.add_argument("--height", type=arg(values.count, "--height", minimum=8), default=360, help="frame height [px]")
+    p.add_argument("--width", type=arg(values.count, "--width", minimum=8), default=640, help="frame width [px]")
     p.add_argument(
         "--state",
         help="write one primary-camera frame (.png) of the start state ('start'), the solved state "
@@ -548,8 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_video)
 
     p = sub.add_parser("view", help="open a task scene in MuJoCo's interactive viewer")
-    p.add_argument("--task", required=True)
-    p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0)
+    p.add_argument("--task", required=True, help=f"one of {_all_names()}")
+    p.add_argument("--seed", type=arg(values.seed, "--seed"), default=0, help="the scene's seed")
     p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("study", help="run a study file's cells into a ledger, merge ledgers, report from them")
@@ -584,8 +616,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("bench", help="measure stepping, rendering and IK speed on this machine")
-    p.add_argument("--task", default="lift_block")
-    p.add_argument("--image-size", type=arg(values.count, "--image-size", minimum=8), default=128)
+    p.add_argument("--task", default="lift_block", help=f"one of {_all_names()}")
+    p.add_argument(
+        "--image-size", type=arg(values.count, "--image-size", minimum=8), default=128, help="rendered image side [px]"
+    )
     p.add_argument("--seconds", type=arg(values.positive, "--seconds"), default=2.0, help="measuring time per figure")
     p.add_argument("--quality", choices=("fast", "full"), default="fast", help="render meshes to measure")
     p.add_argument("--generation", action="store_true", help="measure demo generation (a paper task) instead")
@@ -634,9 +668,21 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="with --against: also env.step's overhead ratio (against raw mj_step) on every task, side by side",
     )
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_bench)
+    _show_defaults(parser)
     return parser
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Give every option with a default a help text, however short, so that `_Help` prints
+    its default (argparse prints nothing at all for an option without help)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _show_defaults(child)
+        elif action.help is None and action.option_strings:
+            action.help = action.dest.replace("_", " ")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

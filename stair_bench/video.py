@@ -145,3 +145,35 @@ def demo_frames(path: str | pathlib.Path, demo: int, height: int = 256) -> list[
         bar[:] = (255, 255, 255) if d["key_moment"][t] else PHASE_COLOURS[int(d["phase"][t])]
         frames.append(np.concatenate([bar, row], axis=0))
     return frames
+
+
+def tasks_figure(
+    out: str | pathlib.Path, seed: int = 0, size: tuple[int, int] = (240, 320), progress: bool = True
+) -> pathlib.Path:
+    """The six paper tasks as one figure: each task's start (seed `seed`) above its solved
+    state (the task's constructed "solved" state, settled), from the primary camera."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tqdm import tqdm
+
+    from stair_bench.tasks import paper_tasks
+
+    tasks = paper_tasks()
+    fig, axes = plt.subplots(2, len(tasks), figsize=(2.6 * len(tasks), 4.4), squeeze=False)
+    for col, cls in enumerate(tqdm(tasks, desc="tasks figure", disable=not progress)):
+        for row, state in enumerate(("start", "solved")):
+            ax = axes[row][col]
+            ax.imshow(state_frame(cls.name, seed, state, size))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if row == 0:
+                ax.set_title(f"{cls.name}\n({cls.level})", fontsize=9)
+        axes[0][0].set_ylabel("start", fontsize=9)
+        axes[1][0].set_ylabel("solved", fontsize=9)
+    fig.tight_layout()
+    out = pathlib.Path(out)
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=110, format=out.suffix.lstrip(".") or "png"))
+    plt.close(fig)
+    return out

@@ -271,6 +271,8 @@ def test_publish_rewrites_the_results_folder_and_the_readme_block_only(smoke_run
     assert "| smoke-state:bc/fluent | stack_bowls | 0% [0%, 0%] | 2 |" in text
     assert (root / "assets" / "results" / "ledgers" / "ledger.jsonl").exists()
     assert (root / "assets" / "results" / "study" / "report.md").exists()
+    page = (root / "docs" / "results.md").read_text()
+    assert page.startswith("# Results") and "](../assets/results/study/rows.png)" in page
     (root / "README.md").write_text("no markers")
     with pytest.raises(ConfigError, match="no results markers"):
         publish([out / "ledger.jsonl"], root)

@@ -14,6 +14,7 @@ README's results summary between its markers; nothing else publishes.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -360,8 +361,24 @@ def check_publish(paths: list[str | Path], root: Path | None = None) -> tuple[Pa
     return readme, results, text
 
 
+DOCS_RESULTS_HEAD = (
+    "# Results\n\nEvery table and figure of the published study, as `stair-bench study report --publish` "
+    "wrote them from the ledgers in `assets/results/ledgers/` (do not edit this page: it is regenerated). "
+    "How each number was measured: the study files in `studies/`, the ledger records (commit, machine, "
+    "settings of every cell) and [statistics.md](statistics.md).\n\n"
+)
+
+
+def docs_results_page(report: str, figures: str) -> str:
+    """docs/results.md: the study report, its figure links pointing at `figures` (relative to docs/)."""
+    body = re.sub(r"!\[([^\]]*)\]\((?!https?:|/|\.\./)([^)]+)\)", lambda m: f"![{m[1]}]({figures}{m[2]})", report)
+    body = re.sub(r"^# stair-bench study report\n+", "", body)
+    return DOCS_RESULTS_HEAD + body
+
+
 def publish(paths: list[str | Path], root: Path | None = None) -> Path:
-    """Rewrite assets/results/ (ledgers, study report, figures) and the README's results block."""
+    """Rewrite assets/results/ (ledgers, study report, figures), docs/results.md and the README's
+    results block."""
     from stair_bench.paths import atomic_write
 
     readme, results, text = check_publish(paths, root)
@@ -374,6 +391,8 @@ def publish(paths: list[str | Path], root: Path | None = None) -> Path:
             atomic_write(dest, lambda tmp, d=data: tmp.write_bytes(d))
     published = sorted(ledgers.glob("*.jsonl"))
     path, summary = study_report(list(published), results / "study")
+    page = docs_results_page(path.read_text(), "../assets/results/study/")
+    atomic_write(readme.parent / "docs" / "results.md", lambda tmp: tmp.write_text(page))
     head, rest = text.split(README_BEGIN, 1)
     _, tail = rest.split(README_END, 1)
     new = head + "\n".join(readme_summary(summary)) + tail
