@@ -3,7 +3,7 @@ builds, the CPU, the torch threads and the device.
 
 A state-track run repeats bit for bit on one machine at a fixed thread count; another thread
 count changes the reduction order of the matrix products, so the gradients differ from the
-second step on and training gives another policy (README, "Rerun the study"). So the thread
+second step on and training gives another policy (docs/statistics.md). So the thread
 count is part of a run's spec (one by default, on every path), and every record says which CPU
 and which builds it came from: what a rerun must match.
 """

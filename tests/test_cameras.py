@@ -10,7 +10,7 @@ the pen is held coaxially by the other gripper, behind the cap. Small objects (t
 the cap, the key and their stands) cover 2-5 px of a 64 px primary view that frames all six
 tasks' workspace; at the paper profile's 128 px each covers >= 6 px. At reset half of each
 wrist view should show the table or the objects; at Menagerie's home pose the objects lie under
-the wrist and the views show 7% (a retracted start pose would give 93%: README, "Cameras").
+the wrist and the views show 7% (a retracted start pose would give 93%: docs/cameras.md).
 Each shortfall is a strict xfail, so the day it is met the marker has to go.
 """
 
@@ -65,7 +65,7 @@ def test_every_task_object_covers_six_pixels_of_the_primary_view_at_64(rows, tas
     assert min(pixels.values()) >= 6, pixels
 
 
-@pytest.mark.xfail(strict=True, reason="Menagerie's home pose: the objects lie under the wrist (README, Cameras)")
+@pytest.mark.xfail(strict=True, reason="Menagerie's home pose: the objects lie under the wrist (docs/cameras.md)")
 @pytest.mark.parametrize("task", ["stack_bowls", "open_lock"])
 def test_half_of_each_wrist_view_shows_the_table_or_objects_at_reset(rows, task):
     filled = [rows[task]["reset"][f"{side}_wrist"]["filled"] for side in ("left", "right")]

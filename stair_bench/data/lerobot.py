@@ -23,7 +23,7 @@ and stair-bench's extras: `phase` (0 transport, 1 alignment), `key_moment`, `pos
 Written as it reads (one demo in memory at a time, parquet row groups and video packets
 streamed to disk) into a hidden temporary folder that is renamed into place at the end: an
 interrupted export leaves no folder that looks complete. Needs the `lerobot` extra (pyarrow
-and PyAV), not LeRobot itself (see the README).
+and PyAV), not LeRobot itself (see docs/data.md).
 """
 
 from __future__ import annotations

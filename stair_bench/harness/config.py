@@ -78,7 +78,7 @@ PROFILES: dict[str, Profile] = {
     ),
     # The state track on 2 cores: policies see the privileged state (STAIR's clips stay video,
     # the primary camera at 32 px); about 45 minutes per row, training plus evaluation. One
-    # policy per task (a deviation from the paper's mixture, README): at this width the mixture
+    # policy per task (a deviation from the paper's mixture, docs/findings.md): at this width the mixture
     # of six tasks learned far less than one task on the same steps per task (stack_bowls: 6/50
     # after 15000 mixed steps, 16/20 after 2500 of its own). The peak lr is high for a
     # transformer (2e-3; gradients clipped at 1): on stack_bowls alone, 2500 steps at 5e-4 left
@@ -87,7 +87,7 @@ PROFILES: dict[str, Profile] = {
     # (`relative_actions` off; the cpu profile keeps offsets): offsets from q_t carry no pull
     # back to the demos' path, and a closed-loop drift of the wrist compounded until the arm
     # reached past the brick on stack_lego (0/50 relative, 2/20 absolute; stack_bowls 35/50 and
-    # 20/20, insert_pen_cap 3/50 and 3/20; README "Actions").
+    # 20/20, insert_pen_cap 3/50 and 3/20; docs/policies.md, "Actions").
     "state": Profile(
         "state", episodes=50, image_size=32, steps=2500, batch_size=256, lr=2e-3, trials=50, max_steps=None,
         model={"dim": 64, "expert_layers": 3, "query_layers": 1, "horizon": 16, "vae_base_dim": 8,

@@ -9,7 +9,7 @@ turned by up to m x half the angular tolerance), and the policy takes over for
 DEMONSTRATOR_VERSION 2, and kept fixed so that rows compare). Once was not enough for that
 style: redoing its approach from the hand-over it took up to 1.54x as long, and a shorter
 horizon would cut off the careful behaviour the protocol is there to reward. The current
-deliberate style finishes within 0.8-1.2x (README, the recovery protocol).
+deliberate style finishes within 0.8-1.2x (docs/harness.md, the recovery protocol).
 
 Seeds are `RECOVERY_SEED_BASE + k`, disjoint from the generators' (< 10^8) and from the full
 protocol's (10^9 + k). Trial (seed, m) is a function of both alone: the hand-over of a seed

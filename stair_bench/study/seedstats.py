@@ -89,7 +89,7 @@ def _draws(row: Row, tasks: list[str], rng: np.random.Generator, reps: int,
     another trial count resamples its own. Before the seeds are drawn, their deviations from
     the mean of the k are widened by sqrt(k / (k - 1)): a bootstrap over k seeds otherwise
     shrinks their variance by (k - 1) / k, which at 3 seeds left the interval at 92-93%
-    coverage (README, "Rerun the study")."""
+    coverage (docs/statistics.md)."""
     out = {}
     for _, members in _groups(row, tasks).items():
         k = row.n_seeds(members[0])
