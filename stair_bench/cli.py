@@ -135,12 +135,23 @@ def cmd_export(args: argparse.Namespace) -> None:
         first = seen.setdefault(path.resolve(), path)
         if first is not path:
             raise ConfigError(f"{path} is given twice (also as {first}); give each demo file or folder once")
+    import zlib
+
     from stair_bench.data.reader import DemoFile
 
+    where: dict[tuple, str] = {}
     for path in files:  # every input opens and passes its checksums before the output folder exists
         with DemoFile(path) as f:
             for i in range(len(f)):
-                f.demo(i, images=False)
+                actions = f.demo(i, images=False)["actions"]
+                # a demo is the same demo wherever it is: a copy, a hard link, an overlapping rerun
+                key = (f.task, f.style, f.info(i)["seed"], zlib.crc32(actions.tobytes()))
+                first = where.setdefault(key, f"{path} demo {i}")
+                if first != f"{path} demo {i}":
+                    raise ConfigError(
+                        f"{path} demo {i} is the same demonstration as {first} ({f.task}, {f.style}, seed "
+                        f"{key[2]}); give each demo once (a copy or a link of a file exports it twice)"
+                    )
     for path in export_lerobot(files, args.out, args.fps, progress=not args.quiet):
         print(f"wrote {path}")
 

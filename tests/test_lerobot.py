@@ -4,6 +4,7 @@ accepts and that reads back to the demo files' numbers."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -146,6 +147,14 @@ def test_a_demo_file_given_twice_is_refused_and_a_finished_dataset_is_never_repl
     for argv in ([demos[0], demos[0]], [demos[0].parent, demos[0]]):
         assert main(["export", *map(str, argv), "--out", str(tmp_path / "x"), "--quiet"]) == 2
         assert "is given twice" in capsys.readouterr().err
+    copy, link = tmp_path / "copy.h5", tmp_path / "link.h5"
+    shutil.copy(demos[0], copy)
+    os.link(demos[0], link)
+    for other in (copy, link):  # the same demos under another name: found by what they are
+        assert main(["export", str(demos[0]), str(other), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+        assert "is the same demonstration as" in capsys.readouterr().err
+    copy.unlink()
+    link.unlink()
     assert not (tmp_path / "x").exists()
     (first,) = lr.export_lerobot(demos[:1], tmp_path, progress=False)
     info = (first / "meta" / "info.json").read_bytes()

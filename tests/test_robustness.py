@@ -561,3 +561,23 @@ def test_a_full_disk_is_one_line_and_leaves_no_partial_output(writer, tmp_path, 
     else:
         assert not list(tmp_path.rglob("checkpoint.pt")) and not [n for n in left if n.endswith(".pt")], left
     assert not [n for n in left if n.endswith(".tmp")], left
+
+
+@pytest.mark.parametrize("found", ["a_users_file", "a_foreign_part"])
+def test_a_parts_folder_this_writer_did_not_make_is_left_alone(found, tmp_path, capsys):
+    """A `.parts/` folder with no index, holding a file no writer makes or a part that is not a
+    demo, was taken over: the bad part deleted, the folder (and the user's file) removed at the
+    pack. Now the writer stops in one line and touches nothing."""
+    from stair_bench.data.store import parts_dir
+
+    path = tmp_path / TASK / "fluent.h5"
+    parts = parts_dir(path)
+    parts.mkdir(parents=True)
+    planted = parts / ("notes.txt" if found == "a_users_file" else "demo_0.h5")
+    planted.write_bytes(os.urandom(2048))
+    argv = ["generate", "--task", TASK, "--style", "fluent", "--episodes", "1", "--no-images", "--out", str(tmp_path)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    message = "which no writer of fluent.h5 makes" if found == "a_users_file" else "is not an intact demo part"
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err, err
+    assert planted.exists() and not path.exists()

@@ -40,6 +40,7 @@ import errno
 import io
 import json
 import os
+import re
 import shutil
 import zlib
 from collections.abc import Callable, Iterator
@@ -163,6 +164,12 @@ class DemoWriter:
         self.failed_seeds: list[int] = []
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._remove_temporaries()
+        foreign = self._foreign()
+        if foreign:
+            raise DatasetError(
+                f"{self.parts} holds {', '.join(foreign[:3])}, which no writer of {self.path.name} makes: stopped "
+                "without touching it; move them elsewhere (or remove the folder) and run again"
+            )
         packed = self.parts / "packed.h5"
         if not self.path.exists() and packed.exists():  # killed after `_unpack` moved it, before the index
             os.replace(packed, self.path)
@@ -172,6 +179,14 @@ class DemoWriter:
         self._stamp = self._on_disk()
 
     # --- trusting nothing it did not write -----------------------------------------------------
+    def _foreign(self) -> list[str]:
+        """What the parts folder holds that no writer of this file makes (its parts, the
+        packed file it moves there, temporary files)."""
+        if not self.parts.is_dir():
+            return []
+        ours = re.compile(r"demo_\d+\.h5|packed\.h5|\..*\.tmp")
+        return sorted(p.name for p in self.parts.iterdir() if not (p.is_file() and ours.fullmatch(p.name)))
+
     def _on_disk(self) -> tuple:
         """What this writer left: the file's identity and the parts folder's (by inode)."""
         try:
@@ -244,9 +259,11 @@ class DemoWriter:
                     extra = json.loads(f.attrs.get("run", "{}"))
             except (OSError, KeyError):
                 ok = False
-            if not ok:
-                part.unlink()
-                return
+            if not ok:  # parts are written by rename, so a bad one is damage or someone else's file
+                raise DatasetError(
+                    f"{part} is not an intact demo part: stopped without touching it; "
+                    + (repair_hint(self.path) if self.path.exists() else "remove it (or the folder) and run again")
+                )
             self.attempts += int(extra.get("attempts", 1))
             self.failed_seeds += list(extra.get("failed_seeds", []))
             self.next_index = int(extra.get("next_index", self.next_index + 1))
