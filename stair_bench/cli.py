@@ -16,6 +16,8 @@ from stair_bench.errors import ConfigError, StairBenchError
 from stair_bench.provenance import DEFAULT_THREADS
 from stair_bench.values import arg
 
+#: what stair-bench keeps in its cache folder (`paths.cache_dir`): all that `cache --clear` removes
+CACHES = ("render_meshes", "handovers", "study_costs.json")
 #: errno values that mean the disk (or the user's quota, or the file-size limit) is full
 FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
@@ -175,11 +177,16 @@ def cmd_cache(args: argparse.Namespace) -> None:
     from stair_bench.paths import cache_dir
 
     root = cache_dir()
-    for entry in sorted(p for p in root.iterdir() if p.is_dir()):
-        size = sum(f.stat().st_size for f in entry.rglob("*") if f.is_file())
-        print(f"{entry.name:16s} {size / 1e6:8.1f} MB")
-        if args.clear:
+    for name in CACHES:  # only what stair-bench writes: the folder may hold other things
+        entry = root / name
+        if not entry.exists():
+            continue
+        files = [f for f in entry.rglob("*") if f.is_file()] if entry.is_dir() else [entry]
+        print(f"{name:18s} {sum(f.stat().st_size for f in files) / 1e6:8.1f} MB")
+        if args.clear and entry.is_dir():
             shutil.rmtree(entry, ignore_errors=True)
+        elif args.clear:
+            entry.unlink(missing_ok=True)
     print(f"{'cleared' if args.clear else 'cache'}: {root} (rebuilt on next use; STAIR_BENCH_CACHE moves it)")
 
 

@@ -15,8 +15,8 @@ import os
 KNOWN = ("egl", "osmesa", "glx", "glfw", "wgl", "cgl", "enable", "enabled", "on", "true", "1", "")
 OFF = ("disable", "disabled", "off", "false", "0")
 
-if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "egl")
+if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY") and not os.environ.get("MUJOCO_GL"):
+    os.environ["MUJOCO_GL"] = "egl"  # unset or empty (MuJoCo's empty means GLFW, which needs a display)
 
 #: The MUJOCO_GL this process was given, where MuJoCo would have refused it (else None).
 BAD: str | None = None

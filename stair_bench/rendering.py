@@ -7,6 +7,8 @@ cameras render without shadows (a shadow map pass costs more than the scene here
 
 from __future__ import annotations
 
+import warnings
+
 import mujoco
 import numpy as np
 
@@ -31,13 +33,18 @@ class CameraRig:
                 f"MUJOCO_GL={gl_backend.BAD!r} is not a GL backend MuJoCo knows; set MUJOCO_GL=egl "
                 "(or osmesa, glfw), or run without images (--no-images, obs_mode='state')"
             )
-        try:
-            self.renderer = mujoco.Renderer(model, height, width)
-        except Exception as e:  # GL context creation fails in many backend-specific ways
-            raise StairBenchError(
-                f"could not create an offscreen renderer ({e}). On a machine without a display set "
-                "MUJOCO_GL=egl (or osmesa) before mujoco is imported, or use obs_mode='state'."
-            ) from None
+        with warnings.catch_warnings(record=True) as said:  # GLFW warns, then fails: one line, not both
+            warnings.simplefilter("always")
+            try:
+                self.renderer = mujoco.Renderer(model, height, width)
+            except Exception as e:  # GL context creation fails in many backend-specific ways
+                why = "; ".join(dict.fromkeys(str(w.message) for w in said)) or str(e)
+                raise StairBenchError(
+                    f"could not create an offscreen renderer ({e}; {why}). On a machine without a display set "
+                    "MUJOCO_GL=egl (or osmesa) before mujoco is imported, or use obs_mode='state'."
+                ) from None
+        for w in said:  # warnings of a renderer that did start are the caller's to see
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
         self.camera_ids = {model.camera(i).name: i for i in range(model.ncam)}
 

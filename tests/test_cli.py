@@ -239,5 +239,10 @@ def test_cache_lists_and_clears_the_machine_caches(tmp_path, monkeypatch, capsys
     out = capsys.readouterr().out
     assert "render_meshes" in out and "2.0 MB" in out and "handovers" in out
     assert (tmp_path / "render_meshes" / "piper-x.npz").exists()
+    (tmp_path / "mine").mkdir()  # a folder the user keeps there: neither listed nor removed
+    (tmp_path / "mine" / "keep.txt").write_text("keep")
+    (tmp_path / "study_costs.json").write_text("{}")
     assert main(["cache", "--clear"]) == 0
-    assert "cleared" in capsys.readouterr().out and list(tmp_path.iterdir()) == []
+    out = capsys.readouterr().out
+    assert "cleared" in out and "mine" not in out and "study_costs.json" in out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"] and (tmp_path / "mine" / "keep.txt").exists()

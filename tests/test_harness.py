@@ -338,7 +338,7 @@ def test_a_bit_flipped_in_a_checkpoints_weights_fails_its_checksum(tmp_path, dat
     assert err.count("\n") == 0 and "do not match their checksum" in err
 
 
-def test_report_finds_the_data_of_runs_that_did_not_record_it(tmp_path, data_dir):
+def test_report_finds_the_data_of_runs_that_did_not_record_it(tmp_path, data_dir, capsys):
     from stair_bench.harness.config import get_profile
     from stair_bench.harness.data import ensure_data
     from stair_bench.harness.report import report
@@ -351,6 +351,11 @@ def test_report_finds_the_data_of_runs_that_did_not_record_it(tmp_path, data_dir
     text = report(tmp_path / "runs", tmp_path / "rep", figures=False, data_dir=data_dir).read_text()
     assert "| baseline/fluent | 100% [21, 100] (1/1) | 90.0%" in text
     assert "stack_bowls     fluent" in text  # its data, found under data_dir/smoke
+    # a run that recorded what it trained on: data_dir's file is used only if it is those demos
+    record = {"task": "stack_bowls", "episodes": 1, "digest": "0" * 16, "path": "gone.h5"}
+    (tmp_path / "runs" / "old" / "config.json").write_text(json.dumps({"data_files": [record]}))
+    text = report(tmp_path / "runs", tmp_path / "rep", figures=False, data_dir=data_dir).read_text()
+    assert "stack_bowls     fluent" not in text and "holds other demos than" in capsys.readouterr().err
 
 
 def test_probe_measures_chunk_error_and_whether_stair_uses_its_condition(tmp_path, data_dir, capsys):

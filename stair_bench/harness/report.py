@@ -12,11 +12,12 @@ from __future__ import annotations
 import json
 import math
 import statistics
+import sys
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from stair_bench.errors import ConfigError, UnknownNameError
+from stair_bench.errors import ConfigError, StairBenchError, UnknownNameError
 from stair_bench.paths import asset_path
 
 LEVELS = ("easy", "middle", "hard")
@@ -93,6 +94,31 @@ def data_label(res: dict[str, Any], run_dir: Path) -> str:
     return res["data"]
 
 
+def recorded_data(runs: list[str]) -> dict[str, dict]:
+    """task -> what the runs' config.json recorded of the demos they trained on (with digest)."""
+    out: dict[str, dict] = {}
+    for run in runs:
+        try:
+            files = json.loads((Path(run) / "config.json").read_text()).get("data_files") or []
+        except (OSError, ValueError, AttributeError):
+            continue
+        out.update({f["task"]: f for f in files if isinstance(f, dict) and "digest" in f and "task" in f})
+    return out
+
+
+def same_demos(path: Path, record: dict) -> bool:
+    """Whether `path` holds the demos `record` (a run's data-file record) names, by content digest."""
+    from stair_bench.data.reader import DemoFile
+    from stair_bench.harness.data import content_digest
+
+    try:
+        with DemoFile(path) as f:
+            groups = f.groups[: int(record.get("episodes", len(f)))]
+            return content_digest(groups, record.get("actions", "actions")) == record["digest"]
+    except (StairBenchError, KeyError, ValueError, OSError):
+        return False
+
+
 #: What every results file and trial holds, and of which type (bool is not an int here).
 RUN_FIELDS = {"profile": str, "policy": str, "data": str, "trials": list}
 TRIAL_FIELDS = {"task": str, "level": str, "seed": int, "success": bool, "steps": int}
@@ -122,6 +148,11 @@ def check_results(res: Any) -> None:
             raise TypeError(f"trial {i}: 'task' is {json.dumps(t['task'])}, not a task of this benchmark") from None
         if t["level"] != level:  # a row's per-level rates count trials by this
             raise TypeError(f"trial {i}: 'level' is {json.dumps(t['level'])}, but {t['task']} is {level!r}")
+    seen: dict[tuple, int] = {}
+    for i, t in enumerate(res["trials"]):  # one trial per task and seed (recovery keys add the offset)
+        first = seen.setdefault((t["task"], t["seed"], t.get("m")), i)
+        if first != i:
+            raise TypeError(f"trials {first} and {i} are both {t['task']} seed {t['seed']}: a trial counted twice")
 
 
 def rate(trials: list[dict]) -> dict[str, Any]:
@@ -600,10 +631,16 @@ def report(
                 folder = get_profile(profile).data_name
             except UnknownNameError:  # a profile this version does not know: its own folder
                 folder = profile
+            trained = recorded_data(cell["runs"])
             for task in dict.fromkeys(t["task"] for t in cell["trials"]):
                 path = output_path(Path(data_dir) / folder, task, style)
-                if path.exists() and not any(Path(f).resolve() == path.resolve() for f in cell["data_files"]):
-                    cell["data_files"].add(str(path.resolve()))
+                if not path.exists() or any(Path(f).resolve() == path.resolve() for f in cell["data_files"]):
+                    continue
+                if task in trained and not same_demos(path, trained[task]):
+                    print(f"report: {path} holds other demos than {name} trained on (its content digest differs); "
+                          "its statistics are left out", file=sys.stderr)  # fmt: skip
+                    continue
+                cell["data_files"].add(str(path.resolve()))
     from stair_bench.paths import staged_folder
 
     with staged_folder(out) as tmp:  # a whole report or the one before: never two mixed
