@@ -16,6 +16,8 @@ from stair_bench.errors import ConfigError, StairBenchError
 from stair_bench.provenance import DEFAULT_THREADS
 from stair_bench.values import arg
 
+#: the most evaluation trials per task one command takes (seeds 10^9 + k; 50 is the norm)
+MAX_TRIALS = 100_000
 #: what stair-bench keeps in its cache folder (`paths.cache_dir`): all that `cache --clear` removes
 CACHES = ("render_meshes", "handovers", "study_costs.json")
 #: errno values that mean the disk (or the user's quota, or the file-size limit) is full
@@ -113,7 +115,11 @@ def cmd_generate(args: argparse.Namespace) -> None:
             workers=args.workers,
             image_size=args.image_size,
             images=not args.no_images,
-            **({"cameras": tuple(c.strip() for c in args.cameras.split(","))} if args.cameras else {}),
+            **(
+                {"cameras": tuple(values.unique([c.strip() for c in args.cameras.split(",")], "--cameras"))}
+                if args.cameras
+                else {}
+            ),
         )
         print(f"wrote {path}")
 
@@ -245,6 +251,9 @@ def cmd_eval(args: argparse.Namespace) -> None:
         trials = 20 if args.trials is None else args.trials
         path = evaluate_scripted(style, task_names(args.tasks), trials, offsets, args.out, args.workers)
     else:
+        if args.tasks:
+            raise ConfigError("--tasks is for the scripted-<style> rows; a trained run is evaluated on the tasks "
+                              "it was trained on (its config.json)")  # fmt: skip
         path = evaluate(args.checkpoint, args.trials, args.device, args.video, workers=args.workers,
                         execution=args.execution, protocol=args.protocol, offsets=offsets,
                         threads=args.threads, batch=args.batch)  # fmt: skip
@@ -507,7 +516,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="a run folder (or its checkpoint.pt), or scripted-fluent / scripted-deliberate: "
         "the demonstrator as a recovery reference row",
     )
-    p.add_argument("--trials", type=arg(values.count, "--trials"), help="per task (default: the profile's)")
+    p.add_argument(
+        "--trials",
+        type=arg(values.count, "--trials", maximum=MAX_TRIALS),
+        help="per task (default: the profile's)",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")
     p.add_argument("--video", action="store_true", help="also write an mp4 per trial")
     p.add_argument("--workers", type=arg(values.count, "--workers"), default=1, help="processes sharing the trials")

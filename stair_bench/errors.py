@@ -25,7 +25,8 @@ class UnknownNameError(StairBenchError, LookupError):
         valid = sorted(valid)
         close = difflib.get_close_matches(name, valid, n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        super().__init__(f"Unknown {kind} {name!r}.{hint} Valid {kind}s: {', '.join(valid)}.")
+        plural = kind[:-1] + "ies" if kind.endswith("y") else kind + "s"
+        super().__init__(f"Unknown {kind} {name!r}.{hint} Valid {plural}: {', '.join(valid)}.")
         self.kind = kind
         self.name = name
         self.valid = valid

@@ -36,8 +36,8 @@ def positive(value: Any, what: str = "value") -> float:
     return x
 
 
-def count(value: Any, what: str = "count", minimum: int = 1) -> int:
-    """A whole number of things, at least `minimum`."""
+def count(value: Any, what: str = "count", minimum: int = 1, maximum: int | None = None) -> int:
+    """A whole number of things, at least `minimum` (and at most `maximum`, where there is one)."""
     if isinstance(value, bool):
         raise ConfigError(f"{what} must be a whole number, got {value!r}")
     try:
@@ -48,6 +48,8 @@ def count(value: Any, what: str = "count", minimum: int = 1) -> int:
         raise ConfigError(f"{what} must be a whole number, got {value!r}")
     if n < minimum:
         raise ConfigError(f"{what} must be at least {minimum}, got {value!r}")
+    if maximum is not None and n > maximum:
+        raise ConfigError(f"{what} must be at most {maximum:,}, got {value!r}")
     return n
 
 
@@ -73,7 +75,7 @@ def image_size(value: Any, low: int = 8, high_w: int = 1280, high_h: int = 720) 
     if h < low or w < low:
         raise ConfigError(f"image size must be at least {low}x{low} pixels, got {h}x{w}")
     if w > high_w or h > high_h:
-        raise ConfigError(f"image size must be at most {high_w}x{high_h} pixels, got {h}x{w}")
+        raise ConfigError(f"image size must be at most {high_h}x{high_w} pixels (height x width), got {h}x{w}")
     return h, w
 
 

@@ -402,7 +402,7 @@ def test_a_trial_whose_level_is_not_its_tasks_is_refused_and_a_torn_log_line_is_
         check_results(res)
     res["trials"][0]["level"] = "easy"
     res["trials"].append(dict(res["trials"][0]))  # the same trial twice would count twice
-    with pytest.raises(TypeError, match="are both stack_bowls seed .*: a trial counted twice"):
+    with pytest.raises(TypeError, match=r"are both stack_bowls seed .*: a trial counted twice"):
         check_results(res)
     (run / "log.jsonl").write_text('{"step": 10, "loss": 1.0}\n{"step": 20, "loss": 0.5}\n{"step": 30, "lo')
     cells = {"state:baseline/fluent": {"runs": [str(run)], "policy": "baseline", "data": "fluent"}}

@@ -56,6 +56,13 @@ def test_interrupted_training_resumes_the_same_run(tmp_path, data_dir, monkeypat
     assert all(torch.equal(a[k], b[k]) for k in a)
     steps = [json.loads(line)["step"] for line in (resumed / "log.jsonl").read_text().splitlines()]
     assert steps == sorted(steps) and steps[-1] == PROFILES["smoke"].steps
+    whole_steps = [json.loads(line)["step"] for line in (whole / "log.jsonl").read_text().splitlines()]
+    assert steps == whole_steps  # the interrupted attempt's rows past its checkpoint are not kept twice
+    # an attempt that died before its first checkpoint (a full disk): its rows go with its work
+    (resumed / "checkpoint.pt").unlink()
+    (resumed / "log.jsonl").write_text('{"step": 10, "loss": 9.0}\n{"step": 20, "lo')
+    again = train_mod.train("resample", "fluent", TASKS, "smoke", tmp_path / "b", data_dir, "cpu", progress=False)
+    assert [json.loads(line)["step"] for line in (again / "log.jsonl").read_text().splitlines()] == whole_steps
 
 
 def test_a_steps_profile_trains_longer_on_the_same_demos_as_a_run_of_its_own(tmp_path, data_dir):

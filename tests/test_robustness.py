@@ -581,3 +581,31 @@ def test_a_parts_folder_this_writer_did_not_make_is_left_alone(found, tmp_path, 
     message = "which no writer of fluent.h5 makes" if found == "a_users_file" else "is not an intact demo part"
     assert message in err and err.count("\n") == 1 and "Traceback" not in err, err
     assert planted.exists() and not path.exists()
+
+
+def test_extending_a_finished_file_keeps_its_demos_out_of_the_parts_folder(tmp_path, capsys, monkeypatch):
+    """Appending to a finished file moved it into `.parts/`, so clearing that folder under the
+    writer lost the demos that were already finished. They now wait beside the file."""
+    from stair_bench.data import store
+    from stair_bench.data.reader import DemoFile
+
+    argv = ["generate", "--task", TASK, "--style", "fluent", "--no-images", "--out", str(tmp_path)]
+    path = tmp_path / TASK / "fluent.h5"
+    assert main([*argv, "--episodes", "2"]) == 0
+    real_append = store.DemoWriter.append
+
+    def append_then_clear(self, demo, attempts, failed):
+        real_append(self, demo, attempts, failed)
+        shutil.rmtree(store.parts_dir(path))  # the scratch folder, cleared under the writer
+
+    monkeypatch.setattr(store.DemoWriter, "append", append_then_clear)
+    assert main([*argv, "--episodes", "4"]) == 2
+    assert "changed while this writer held it" in capsys.readouterr().err
+    monkeypatch.undo()
+    assert main(["repair", str(path)]) == 0 and "2 intact demos" in capsys.readouterr().out
+    assert main([*argv, "--episodes", "4"]) == 0
+    with DemoFile(path) as f:
+        assert len(f) == 4
+        for i in range(4):
+            f.demo(i)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["fluent.h5", "fluent.h5.lock"]

@@ -22,7 +22,9 @@ file in `<style>.h5.parts/`, written under a temporary name and renamed into pla
 every demo. Any moment's `<style>.h5` is therefore a valid file holding every finished demo.
 When the run completes, the demos are copied into one self-contained file (renamed over the
 index) and the parts are removed; a writer that finds a packed file beside its parts (killed
-in between) drops the parts. Temporary files of failed writes are removed, then or at the next
+in between) drops the parts. More demos appended to a finished file move it to a hidden
+sibling, `.<style>.h5.base`, which the index links: never into the parts folder, so clearing
+that folder loses only the demos not yet packed. Temporary files of failed writes are removed, then or at the next
 start. One writer at a time: `generate` holds the output's lock (`stair_bench/locks.py`).
 
 A lock file is advice: a person can delete it, or the `.parts/` folder, under a live writer.
@@ -170,9 +172,9 @@ class DemoWriter:
                 f"{self.parts} holds {', '.join(foreign[:3])}, which no writer of {self.path.name} makes: stopped "
                 "without touching it; move them elsewhere (or remove the folder) and run again"
             )
-        packed = self.parts / "packed.h5"
-        if not self.path.exists() and packed.exists():  # killed after `_unpack` moved it, before the index
-            os.replace(packed, self.path)
+        self.base = base_path(self.path)
+        if not self.path.exists() and self.base.exists():  # killed after `_unpack` moved it, before the index
+            os.replace(self.base, self.path)
         if self.path.exists():
             self._resume()
         self._adopt_parts()
@@ -194,11 +196,13 @@ class DemoWriter:
             file = (st.st_ino, st.st_mtime_ns, st.st_size)
         except FileNotFoundError:
             file = None
-        try:
-            parts = os.stat(self.parts).st_ino
-        except FileNotFoundError:
-            parts = None
-        return file, parts
+        others = []
+        for folder in (self.parts, self.base):
+            try:
+                others.append(os.stat(folder).st_ino)
+            except FileNotFoundError:
+                others.append(None)
+        return file, *others
 
     def _check(self) -> None:
         """Before a change: the lock still ours, the file and its parts as this writer left them."""
@@ -234,11 +238,12 @@ class DemoWriter:
             self.failed_seeds = list(json.loads(f.attrs["failed_seeds"]))
             self.next_index = int(f.attrs["next_index"])
             links = [(f["data"].get(n, getlink=True), n) for n in names]
-        if packed:  # a finished file: it becomes one part if more demos are appended
+        if packed:  # a finished file: it becomes the base of an index if more demos are appended
             self._packed = True
             if self.parts.exists():  # killed between the pack's rename and the parts' removal
                 shutil.rmtree(self.parts)
-            self.links = [(f"{self.parts.name}/packed.h5", f"/data/{n}") for n in names]
+            self.base.unlink(missing_ok=True)  # the same: the pack holds the base's demos
+            self.links = [(self.base.name, f"/data/{n}") for n in names]
         else:
             self.links = [(link.filename, link.path) for link, _ in links]
             self._check_parts("the file cannot be resumed")
@@ -284,7 +289,7 @@ class DemoWriter:
         self._check()
         self.parts.mkdir(exist_ok=True)
         if self._packed:
-            os.replace(self.path, self.parts / "packed.h5")
+            os.replace(self.path, self.base)  # beside the file, not in its parts folder: never scratch
             self._packed = False
         self._stamp = self._on_disk()
 
@@ -350,7 +355,14 @@ class DemoWriter:
                 with h5py.File(self.path.parent / file, "r") as src:
                     src.copy(src[group], data, name=f"demo_{i}")
         shutil.rmtree(self.parts)  # a kill before this: the next writer finds the packed file and drops them
+        self.base.unlink(missing_ok=True)
         self._packed, self._stamp = True, self._on_disk()
+
+
+def base_path(path: Path) -> Path:
+    """Where a finished file goes while more demos are appended to it (the index at `path`
+    links its demos): a hidden sibling, outside the parts folder that a user may clear."""
+    return path.with_name(f".{path.name}.base")
 
 
 def repair_hint(path: Path) -> str:
@@ -398,7 +410,7 @@ def repair(path: str | os.PathLike) -> tuple[int, list[str]]:
         else:
             kept.append((source, group))
     parts = parts_dir(path)
-    if not dropped and all(src == path for src, _ in kept) and not parts.exists():
+    if not dropped and all(src == path for src, _ in kept) and not parts.exists() and not base_path(path).exists():
         return len(kept), []  # packed and intact: nothing to do
     _room_for(path.parent, sum(src.stat().st_size for src in {src for src, _ in kept}))
     with _atomic_h5(path, in_memory=False) as f:
@@ -409,4 +421,5 @@ def repair(path: str | os.PathLike) -> tuple[int, list[str]]:
             with h5py.File(source, "r") as src:
                 src.copy(src[group], data, name=f"demo_{i}")
     shutil.rmtree(parts, ignore_errors=True)
+    base_path(path).unlink(missing_ok=True)  # its intact demos are in the new file
     return len(kept), dropped

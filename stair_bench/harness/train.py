@@ -26,6 +26,7 @@ from stair_bench.harness.config import get_profile
 from stair_bench.harness.data import DATA_CONDITIONS, action_key, describe_files, ensure_data
 from stair_bench.harness.run import RunSpec, task_index, write_config
 from stair_bench.locks import exclusive
+from stair_bench.paths import atomic_write
 from stair_bench.policy.registry import load_preset
 from stair_bench.provenance import DEFAULT_THREADS, check_threads, torch_threads
 
@@ -49,6 +50,23 @@ def train_row(
     names = task_names(tasks)
     groups = [[t] for t in names] if get_profile(profile).per_task else [names]
     return [train(policy, data, group, profile, *args, **kwargs) for group in groups]
+
+
+def trim_log(path: Path, upto: int | None) -> None:
+    """Drop what an earlier attempt logged past the checkpoint this one starts from (`upto`;
+    None: it starts fresh, so every row is gone with its work), and any torn line: the log of a
+    finished run is then the log of one training."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if upto is not None and isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= upto:
+            keep.append(line + "\n")
+    atomic_write(path, lambda tmp: tmp.write_text("".join(keep)))
 
 
 def train(
@@ -120,6 +138,7 @@ def _loop(run: Path, spec: RunSpec, model, batches, dev, desc: str, progress: bo
         model.noise.set_state(state["noise"].cpu())  # RNG states are CPU tensors on any device
         step = state["step"]
         wall0 = float(state.get("wall_s", 0.0))
+    trim_log(run / "log.jsonl", step if not fresh else None)
     logged = model.prepare(batches, prof.budget, fresh)
     if logged:
         with open(run / "log.jsonl", "a") as log:

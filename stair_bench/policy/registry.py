@@ -104,6 +104,9 @@ def load_preset(name: str) -> Preset:
     path = Path(name) if name.endswith(".toml") else presets_dir() / f"{name}.toml"
     if not path.exists():
         names = sorted(p.stem for p in presets_dir().glob("*.toml"))
+        if name.endswith(".toml"):  # a file the user means: say that it is missing
+            listed = ", ".join(names)
+            raise ConfigError(f"{name}: no such preset file; give a .toml path that exists, or one of {listed}")
         raise UnknownNameError("policy", name, names)
     if not path.is_file():
         raise ConfigError(f"{path}: not a regular file; give a preset .toml file")
