@@ -211,12 +211,18 @@ def export_lerobot(
         with DemoFile(f) as d:
             by_style.setdefault(d.style, []).append(Path(f))
     out = Path(out)
+    made = not out.exists()
     written = []
-    for style, paths in sorted(by_style.items()):
-        target = out / style
-        if (target / "meta" / "info.json").exists():
-            raise ConfigError(f"{target} already holds a dataset; remove it or pass another --out")
-        written.append(_export_style(pa, pq, av, style, paths, target, fps, progress))
+    try:
+        for style, paths in sorted(by_style.items()):
+            target = out / style
+            if (target / "meta" / "info.json").exists():
+                raise ConfigError(f"{target} already holds a dataset; remove it or pass another --out")
+            written.append(_export_style(pa, pq, av, style, paths, target, fps, progress))
+    except BaseException:
+        if made and out.is_dir() and not any(out.iterdir()):  # a failed first export leaves no empty --out
+            out.rmdir()
+        raise
     return written
 
 
