@@ -500,9 +500,10 @@ def test_a_writer_whose_lock_or_parts_are_removed_stops_and_repair_keeps_the_int
         printed = capsys.readouterr().out
         assert printed.count("dropped demo_") == (2 if removed == "parts" else 1)
         with DemoFile(path) as f:
-            assert len(f) == (
-                0 if removed == "parts" else 2
-            )  # one_part: the third demo was made, then the pack refused
+            kept = 0 if removed == "parts" else 2  # one_part: the third demo was made, then the pack refused
+            assert len(f) == kept
+            assert int(f.attrs["attempts"]) == kept + len(json.loads(f.attrs["failed_seeds"]))  # no phantom tries
+            assert len(json.loads(f.attrs["repaired"])) == (2 if removed == "parts" else 1)
         assert main(argv) == 0
     with DemoFile(path) as f:
         assert len(f) == 3 and len({f.info(i)["seed"] for i in range(3)}) == 3

@@ -416,6 +416,10 @@ def repair(path: str | os.PathLike) -> tuple[int, list[str]]:
     with _atomic_h5(path, in_memory=False) as f:
         f.attrs.update(attrs)
         f.attrs["episodes"] = len(kept)
+        if dropped:  # every try is a kept demo or a failed seed: the dropped demos' tries go with them
+            failed = json.loads(attrs.get("failed_seeds", "[]"))
+            f.attrs["attempts"] = len(kept) + len(failed)
+            f.attrs["repaired"] = json.dumps(json.loads(attrs.get("repaired", "[]")) + dropped)
         data = f.create_group("data")
         for i, (source, group) in enumerate(kept):
             with h5py.File(source, "r") as src:
