@@ -70,8 +70,8 @@ def exclusive(output: str | os.PathLike, what: str = "") -> Iterator[Lock]:
             holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
             os.close(fd)
             raise LockedError(
-                f"{output} is being written by {holder}{f' ({what})' if what else ''}; wait for it to finish "
-                "or stop it, then run again"
+                f"{output} is being written by {holder}, so {what or 'this command'} cannot write it now; wait "
+                "for that one to finish or stop it, then run again"
             ) from None
         lock = Lock(path, fd, Path(output))
         if lock.ours():

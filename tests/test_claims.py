@@ -407,3 +407,23 @@ def test_a_trial_whose_level_is_not_its_tasks_is_refused_and_a_torn_log_line_is_
     (run / "log.jsonl").write_text('{"step": 10, "loss": 1.0}\n{"step": 20, "loss": 0.5}\n{"step": 30, "lo')
     cells = {"state:baseline/fluent": {"runs": [str(run)], "policy": "baseline", "data": "fluent"}}
     assert plot_losses(cells, tmp_path / "loss.png", "t") and (tmp_path / "loss.png").stat().st_size > 0
+
+
+def test_a_results_file_edited_after_eval_is_refused_by_its_digest(tmp_path, capsys):
+    """A trial flipped to a success by hand was counted: results files now carry the digest of
+    their content, as checkpoints and demo files do, and the report refuses one that differs."""
+    import json
+
+    from stair_bench.cli import main
+    from stair_bench.harness.seal import sealed
+
+    run = tmp_path / "runs" / "a"
+    _results(run, "baseline", "fluent", {"stack_bowls": 1, "open_lock": 0}, 3)
+    path = run / "results.json"
+    path.write_text(json.dumps(sealed(json.loads(path.read_text())), indent=2))
+    assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "rep")]) == 0
+    edited = json.loads(path.read_text())
+    edited["trials"][-1]["success"] = True
+    path.write_text(json.dumps(edited, indent=2))
+    assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "rep")]) == 2
+    assert "does not match its sha256 digest (edited or damaged)" in capsys.readouterr().err

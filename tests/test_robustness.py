@@ -28,7 +28,7 @@ TASK = "stack_bowls"
 def test_a_second_writer_is_refused_naming_the_holder(tmp_path):
     out = tmp_path / "x.h5"
     with exclusive(out, "stair-bench generate"):
-        with pytest.raises(LockedError, match=rf"x\.h5 is being written by PID {os.getpid()} on .*wait for it"):
+        with pytest.raises(LockedError, match=rf"x\.h5 is being written by PID {os.getpid()} on .*wait for that one"):
             with exclusive(out):
                 pass
     with exclusive(out):  # released with the block

@@ -246,7 +246,9 @@ def _write_results(
         "table": table(results) if protocol == "full" else recovery_table(results),
     }
     path = run / ("results.json" if protocol == "full" else "results_recovery.json")
-    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(out, indent=2)))
+    from stair_bench.harness.seal import sealed  # the reader checks it
+
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(sealed(out), indent=2)))
     return path
 
 

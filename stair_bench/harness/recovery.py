@@ -264,5 +264,7 @@ def evaluate_scripted(style: str, tasks, trials: int, offsets=OFFSETS, out=".", 
         res = {"policy": f"scripted-{style}", "data": style, "profile": "scripted", "protocol": "recovery",
                "trials": rows, "table": recovery_table(rows)}  # fmt: skip
         path = run / "results_recovery.json"
-        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(res, indent=2)))
+        from stair_bench.harness.seal import sealed  # the reader checks it
+
+        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(sealed(res), indent=2)))
     return path

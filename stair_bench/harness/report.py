@@ -126,7 +126,12 @@ TRIAL_FIELDS = {"task": str, "level": str, "seed": int, "success": bool, "steps"
 
 def check_results(res: Any) -> None:
     """A TypeError naming the first field of a results file (or of one of its trials) that is
-    missing or of the wrong type: a report counts only what trials truly record."""
+    missing or of the wrong type, or saying that its content does not match its digest (files
+    from before digests have none): a report counts only what trials truly record."""
+    from stair_bench.harness.seal import intact
+
+    if not intact(res):
+        raise TypeError("its content does not match its sha256 digest (edited or damaged)")
 
     def wrong(record: Any, fields: dict[str, type], where: str) -> None:
         if not isinstance(record, dict):
