@@ -679,8 +679,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--against",
         metavar="TREE",
-        help="with --policies: also measure another checkout of this project (e.g. a `git worktree` of an "
-        "older commit), alternating, and print both with their ratio",
+        help="with --policies and/or --env: also measure another checkout of this project (e.g. a `git "
+        "worktree` of an older commit), alternating, and print both with their ratio",
     )
     p.add_argument(
         "--repeats",
